@@ -1,0 +1,226 @@
+"""Forward kinematics of a :class:`~uniphys_rl.character.Skeleton` in torch, batched.
+
+Everything is in MJCF body order and follows MuJoCo's conventions, so that the results equal
+MuJoCo's ``xpos`` / ``xquat`` / body velocities for the same ``qpos`` / ``qvel``:
+
+* ``root_pos (..., 3)``, ``root_rot (..., 4)`` (wxyz) and ``dof_pos (..., 69)`` make ``qpos``.
+* ``root_lin_vel (..., 3)`` and ``root_ang_vel (..., 3)`` are in the **world** frame here;
+  MuJoCo's free-joint ``qvel[3:6]`` is the angular velocity in the root's *body* frame
+  (:func:`qvel_from_state` converts).
+* ``dof_vel (..., 69)`` are hinge rates (the time derivatives of the Euler angles).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from .character.skeleton import FOOT_BODIES, NUM_DOFS, Skeleton, default_skeleton
+from .rotations import (
+    euler_xyz_to_quat,
+    quat_apply,
+    quat_apply_inverse,
+    quat_mul,
+    quat_to_euler_xyz,
+    wrap_angle,
+)
+
+__all__ = [
+    "SkeletonTensors",
+    "skeleton_tensors",
+    "forward_kinematics",
+    "velocity_kinematics",
+    "local_rot_from_dof",
+    "dof_from_local_rot",
+    "qpos_from_state",
+    "qvel_from_state",
+    "state_from_qpos",
+    "foot_points",
+    "lowest_foot_height",
+]
+
+
+class SkeletonTensors:
+    """Cached tensors of a skeleton on one device/dtype: offsets, parents, foot corners."""
+
+    def __init__(self, skeleton: Skeleton, dtype=torch.float32, device=None):
+        self.skeleton = skeleton
+        self.parents = skeleton.parents
+        self.offsets = skeleton.offsets(dtype=dtype, device=device)  # (B, 3)
+        self.foot_ids = skeleton.indices(FOOT_BODIES)
+        corners = []
+        for name in FOOT_BODIES:
+            g = skeleton.bodies[skeleton.index(name)].geom
+            if g.kind != "box":
+                raise ValueError(f"foot body {name} must have a box geom, got {g.kind}")
+            signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+            corners.append(np.asarray(g.pos) + signs * np.asarray(g.size))
+        self.foot_corners = torch.tensor(np.stack(corners), dtype=dtype, device=device)  # (4, 8, 3)
+
+
+@lru_cache(maxsize=32)
+def _cached(skeleton: Skeleton, dtype: torch.dtype, device: str) -> SkeletonTensors:
+    return SkeletonTensors(skeleton, dtype=dtype, device=torch.device(device))
+
+
+def skeleton_tensors(skeleton: Skeleton | None, like: torch.Tensor) -> SkeletonTensors:
+    """The cached :class:`SkeletonTensors` for ``skeleton`` on ``like``'s device and dtype."""
+    return _cached(skeleton or default_skeleton(), like.dtype, str(like.device))
+
+
+def local_rot_from_dof(root_rot: torch.Tensor, dof_pos: torch.Tensor) -> torch.Tensor:
+    """Local body rotations ``(..., 24, 4)`` from the root rotation and hinge angles ``(..., 69)``.
+
+    Entry 0 is the root's world rotation; entry ``i`` the rotation of body ``i`` in its parent.
+    """
+    joints = euler_xyz_to_quat(dof_pos.reshape(*dof_pos.shape[:-1], -1, 3))
+    return torch.cat((root_rot[..., None, :], joints), dim=-2)
+
+
+def forward_kinematics(
+    root_pos: torch.Tensor, local_rot: torch.Tensor, skeleton: Skeleton | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """World body positions and rotations.
+
+    Args:
+        root_pos: ``(..., 3)`` world position of the root body origin.
+        local_rot: ``(..., B, 4)`` local rotations (entry 0: the root's world rotation).
+        skeleton: the body tree (default: the built-in body).
+
+    Returns:
+        ``body_pos (..., B, 3)`` and ``body_rot (..., B, 4)`` in the world frame.
+    """
+    st = skeleton_tensors(skeleton, root_pos)
+    pos: list[torch.Tensor] = []
+    rot: list[torch.Tensor] = []
+    for i, p in enumerate(st.parents):
+        if p < 0:
+            pos.append(root_pos)
+            rot.append(local_rot[..., i, :])
+        else:
+            pos.append(pos[p] + quat_apply(rot[p], st.offsets[i].expand_as(root_pos)))
+            rot.append(quat_mul(rot[p], local_rot[..., i, :]))
+    return torch.stack(pos, dim=-2), torch.stack(rot, dim=-2)
+
+
+def velocity_kinematics(
+    body_pos: torch.Tensor,
+    body_rot: torch.Tensor,
+    dof_pos: torch.Tensor,
+    root_lin_vel: torch.Tensor,
+    root_ang_vel: torch.Tensor,
+    dof_vel: torch.Tensor,
+    skeleton: Skeleton | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """World linear and angular velocities of every body origin (as MuJoCo's body velocities).
+
+    Args:
+        body_pos, body_rot: ``(..., B, 3)`` / ``(..., B, 4)`` from :func:`forward_kinematics`.
+        dof_pos, dof_vel: ``(..., 69)`` hinge angles and rates.
+        root_lin_vel, root_ang_vel: ``(..., 3)`` world-frame root velocities.
+
+    Returns:
+        ``body_lin_vel (..., B, 3)`` and ``body_ang_vel (..., B, 3)``.
+    """
+    st = skeleton_tensors(skeleton, body_pos)
+    euler = dof_pos.reshape(*dof_pos.shape[:-1], -1, 3)
+    rate = dof_vel.reshape(*dof_vel.shape[:-1], -1, 3)
+    ex = torch.zeros_like(root_lin_vel)
+    ex[..., 0] = 1.0
+    ey = torch.zeros_like(root_lin_vel)
+    ey[..., 1] = 1.0
+    ez = torch.zeros_like(root_lin_vel)
+    ez[..., 2] = 1.0
+    lin: list[torch.Tensor] = []
+    ang: list[torch.Tensor] = []
+    for i, p in enumerate(st.parents):
+        if p < 0:
+            lin.append(root_lin_vel)
+            ang.append(root_ang_vel)
+            continue
+        a = euler[..., i - 1, :]
+        r = rate[..., i - 1, :]
+        q_p = body_rot[..., p, :]
+        qx = euler_xyz_to_quat(torch.stack((a[..., 0], torch.zeros_like(a[..., 0]),
+                                            torch.zeros_like(a[..., 0])), -1))
+        qxy = euler_xyz_to_quat(torch.stack((a[..., 0], a[..., 1], torch.zeros_like(a[..., 0])), -1))
+        w_local = (r[..., 0:1] * ex + r[..., 1:2] * quat_apply(qx, ey) + r[..., 2:3] * quat_apply(qxy, ez))
+        w = ang[p] + quat_apply(q_p, w_local)
+        v = lin[p] + torch.linalg.cross(ang[p], body_pos[..., i, :] - body_pos[..., p, :], dim=-1)
+        lin.append(v)
+        ang.append(w)
+    return torch.stack(lin, dim=-2), torch.stack(ang, dim=-2)
+
+
+def dof_from_local_rot(local_rot: torch.Tensor, time_dim: int | None = None) -> torch.Tensor:
+    """Hinge angles ``(..., 69)`` that reproduce local joint rotations ``(..., 24, 4)``.
+
+    Each rotation has two intrinsic-XYZ Euler solutions; without ``time_dim`` the one with the
+    smaller ``|a| + |c|`` is taken (so a bent knee is a large y angle, not a flipped triple).
+    With ``time_dim`` (a sequence), the first frame is chosen that way and each later frame takes
+    the solution closest to the previous one, then angles are unwrapped, so that the DoF
+    trajectory is continuous and can be differentiated.
+    """
+    e1 = quat_to_euler_xyz(local_rot[..., 1:, :])  # (..., 23, 3), b in [-pi/2, pi/2]
+    b2 = torch.where(e1[..., 1] >= 0, math.pi - e1[..., 1], -math.pi - e1[..., 1])
+    e2 = torch.stack((wrap_angle(e1[..., 0] + math.pi), b2, wrap_angle(e1[..., 2] + math.pi)), -1)
+    if time_dim is None:
+        c1 = e1[..., 0].abs() + e1[..., 2].abs()
+        c2 = e2[..., 0].abs() + e2[..., 2].abs()
+        e = torch.where((c2 < c1)[..., None], e2, e1)
+        return e.flatten(-2)
+    e1 = e1.movedim(time_dim, 0)
+    e2 = e2.movedim(time_dim, 0)
+    out = torch.empty_like(e1)
+    c1 = e1[0, ..., 0].abs() + e1[0, ..., 2].abs()
+    c2 = e2[0, ..., 0].abs() + e2[0, ..., 2].abs()
+    out[0] = torch.where((c2 < c1)[..., None], e2[0], e1[0])
+    for t in range(1, e1.shape[0]):
+        prev = out[t - 1]
+        # bring both candidates to the 2*pi branch nearest the previous frame
+        a1 = prev + wrap_angle(e1[t] - prev)
+        a2 = prev + wrap_angle(e2[t] - prev)
+        d1 = (a1 - prev).abs().sum(-1)
+        d2 = (a2 - prev).abs().sum(-1)
+        out[t] = torch.where((d2 < d1)[..., None], a2, a1)
+    return out.movedim(0, time_dim).flatten(-2)
+
+
+def qpos_from_state(root_pos: torch.Tensor, root_rot: torch.Tensor, dof_pos: torch.Tensor) -> torch.Tensor:
+    """MuJoCo ``qpos (..., 76)``."""
+    return torch.cat((root_pos, root_rot, dof_pos), dim=-1)
+
+
+def qvel_from_state(
+    root_rot: torch.Tensor, root_lin_vel: torch.Tensor, root_ang_vel: torch.Tensor, dof_vel: torch.Tensor
+) -> torch.Tensor:
+    """MuJoCo ``qvel (..., 75)``: the free joint's angular velocity goes into the body frame."""
+    return torch.cat((root_lin_vel, quat_apply_inverse(root_rot, root_ang_vel), dof_vel), dim=-1)
+
+
+def state_from_qpos(qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Split ``qpos (..., 76)`` into ``root_pos (..., 3)``, ``root_rot (..., 4)``, ``dof_pos (..., 69)``."""
+    if qpos.shape[-1] != 7 + NUM_DOFS:
+        raise ValueError(f"qpos must have {7 + NUM_DOFS} numbers, got {qpos.shape[-1]}")
+    return qpos[..., :3], qpos[..., 3:7], qpos[..., 7:]
+
+
+def foot_points(body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None) -> torch.Tensor:
+    """World positions of the 8 corners of each foot box ``(..., 4, 8, 3)``.
+
+    Feet in order ``FOOT_BODIES`` = (L_Ankle, L_Toe, R_Ankle, R_Toe).
+    """
+    st = skeleton_tensors(skeleton, body_pos)
+    p = body_pos[..., st.foot_ids, :]  # (..., 4, 3)
+    q = body_rot[..., st.foot_ids, :]  # (..., 4, 4)
+    corners = st.foot_corners  # (4, 8, 3)
+    return p[..., None, :] + quat_apply(q[..., None, :].expand(*q.shape[:-1], 8, 4),
+                                        corners.expand(*q.shape[:-2], 4, 8, 3))
+
+
+def lowest_foot_height(body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None) -> torch.Tensor:
+    """Height of the lowest corner of each foot box ``(..., 4)`` (L_Ankle, L_Toe, R_Ankle, R_Toe)."""
+    return foot_points(body_pos, body_rot, skeleton)[..., 2].amin(-1)

@@ -1,0 +1,13 @@
+"""Motions: the clip format, processing, the motion library, importers and the demo generator."""
+
+from .clip import LabelSegment, Motion, MotionError
+from .demo import DEMO_CLIPS, demo_motions
+from .library import MotionLib
+from .processing import FRAME_KEYS, ground_correct, motion_frames, prepare, resample, rotate_heading
+from .quality import foot_metrics
+
+__all__ = [
+    "LabelSegment", "Motion", "MotionError", "MotionLib", "FRAME_KEYS", "ground_correct",
+    "motion_frames", "prepare", "resample", "rotate_heading", "foot_metrics", "demo_motions",
+    "DEMO_CLIPS",
+]

@@ -1,0 +1,7 @@
+"""Placeholder: being written (procedural demo motions)."""
+
+DEMO_CLIPS: tuple[str, ...] = ()
+
+
+def demo_motions():
+    raise NotImplementedError
