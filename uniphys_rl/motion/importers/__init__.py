@@ -1,0 +1,180 @@
+"""Importers: files of other formats -> :class:`~uniphys_rl.motion.clip.Motion`.
+
+=============  ==========================================  =====================================
+extension      format                                      loader
+=============  ==========================================  =====================================
+``.npz``       AMASS (SMPL 72, SMPL-H 156, SMPL-X 165)      :func:`.amass.load_amass`
+``.bvh``       BVH, CMU 31-joint skeleton (and aliases)    :func:`.bvh.load_bvh`
+``.npy``       poselib ``SkeletonMotion`` (AMP humanoid)    :func:`.poselib.load_poselib`
+``.txt``       DeepMimic motion (JSON ``Frames``)          :func:`.deepmimic.load_deepmimic`
+=============  ==========================================  =====================================
+
+Label files (``load_labels``): BABEL ``.json``, HumanML3D text folders or files, and the CMU
+index text (``cmu-mocap-index-text.txt``). A CMU index lying beside ``.bvh`` files is used for
+them automatically.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from ..clip import LabelSegment, Motion, MotionError
+
+__all__ = ["MOTION_EXTENSIONS", "load_motion", "find_motion_files", "load_labels", "LabelIndex"]
+
+MOTION_EXTENSIONS: dict[str, tuple[str, str]] = {
+    ".npz": ("amass", "load_amass"),
+    ".bvh": ("bvh", "load_bvh"),
+    ".npy": ("poselib", "load_poselib"),
+    ".txt": ("deepmimic", "load_deepmimic"),
+}
+CMU_INDEX_NAME = "cmu-mocap-index-text.txt"
+
+
+def _loader(ext: str) -> Callable[..., Motion]:
+    mod, fn = MOTION_EXTENSIONS[ext]
+    return getattr(importlib.import_module(f"{__name__}.{mod}"), fn)
+
+
+def _looks_like_deepmimic(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(256).lstrip()
+    except OSError:
+        return False
+    return head.startswith(b"{")
+
+
+def find_motion_files(sources: Iterable[str | Path]) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """Expand files and folders into motion files.
+
+    Returns:
+        ``(files, rejected)``: motion files in a stable order, and ``(path, reason)`` for named
+        files that cannot be motions (unknown extension, missing). Inside folders, files of other
+        types and ``.txt`` files that are not DeepMimic JSON (readmes, label files) are skipped.
+    """
+    files: list[Path] = []
+    rejected: list[tuple[Path, str]] = []
+    for src in sources:
+        p = Path(src)
+        if p.is_dir():
+            for f in sorted(p.rglob("*")):
+                if not f.is_file() or f.suffix.lower() not in MOTION_EXTENSIONS:
+                    continue
+                if f.suffix.lower() == ".txt" and not _looks_like_deepmimic(f):
+                    continue
+                files.append(f)
+        elif p.is_file():
+            if p.suffix.lower() in MOTION_EXTENSIONS:
+                files.append(p)
+            else:
+                known = ", ".join(MOTION_EXTENSIONS)
+                rejected.append((p, f"unknown extension {p.suffix or '(none)'!r} (known: {known})"))
+        else:
+            rejected.append((p, "no such file or folder"))
+    return files, rejected
+
+
+class LabelIndex:
+    """Text labels from label files, looked up by motion file path or clip name."""
+
+    def __init__(self) -> None:
+        self.by_key: dict[str, list[LabelSegment]] = {}
+        self.cmu: dict[str, str] = {}
+
+    def add(self, key: str, segments: list[LabelSegment]) -> None:
+        self.by_key.setdefault(_norm(key), []).extend(segments)
+
+    def lookup(self, path: Path, duration_s: float) -> list[LabelSegment]:
+        """Segments for a motion file: exact path suffix match, then stem; CMU ids last."""
+        parts = [x.lower() for x in path.with_suffix("").parts]
+        for i in range(len(parts)):
+            key = "/".join(parts[i:])
+            if key in self.by_key:
+                return self._fill(self.by_key[key], duration_s)
+        if path.stem in self.cmu:
+            return [LabelSegment(0.0, duration_s, self.cmu[path.stem])]
+        return []
+
+    @staticmethod
+    def _fill(segs: list[LabelSegment], duration_s: float) -> list[LabelSegment]:
+        # a segment with end < 0 means "to the end of the clip"
+        return [LabelSegment(s.start_s, duration_s if s.end_s < 0 else s.end_s, s.text) for s in segs]
+
+
+def _norm(key: str) -> str:
+    k = key.replace("\\", "/").lower()
+    for ext in (".npz", ".bvh", ".npy", ".txt", ".json"):
+        if k.endswith(ext):
+            k = k[: -len(ext)]
+    return k.strip("/")
+
+
+def load_labels(paths: Iterable[str | Path], index: LabelIndex | None = None) -> LabelIndex:
+    """Read label files into a :class:`LabelIndex` (raises :class:`MotionError` on bad files)."""
+    index = index or LabelIndex()
+    for src in paths:
+        p = Path(src)
+        if not p.exists():
+            raise MotionError(p, "no such label file or folder")
+        if p.is_dir():
+            from .humanml3d import load_humanml3d_text
+
+            for f in sorted(p.rglob("*.txt")):
+                index.add(f.stem, load_humanml3d_text(f))
+        elif p.suffix.lower() == ".json":
+            from .babel import load_babel
+
+            for key, segs in load_babel(p).items():
+                index.add(key, segs)
+        elif p.name == CMU_INDEX_NAME or _is_cmu_index(p):
+            from .cmu_index import load_cmu_index
+
+            index.cmu.update(load_cmu_index(p))
+        elif p.suffix.lower() == ".txt":
+            from .humanml3d import load_humanml3d_text
+
+            index.add(p.stem, load_humanml3d_text(p))
+        else:
+            raise MotionError(p, "unknown label file (expected BABEL .json, HumanML3D .txt, CMU index)")
+    return index
+
+
+def _is_cmu_index(p: Path) -> bool:
+    try:
+        head = p.read_text(errors="replace")[:2000]
+    except OSError:
+        return False
+    return "Carnegie-Mellon" in head or "mocap.cs.cmu.edu" in head
+
+
+def load_motion(path: str | Path, labels: LabelIndex | None = None, name: str | None = None) -> Motion:
+    """Load one motion file by extension; labels from ``labels`` when it knows the file.
+
+    Raises:
+        MotionError: with a one-line ``"<path>: <problem>"`` message for any bad input.
+    """
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in MOTION_EXTENSIONS:
+        raise MotionError(p, f"unknown extension {ext or '(none)'!r} (known: {', '.join(MOTION_EXTENSIONS)})")
+    if not p.is_file():
+        raise MotionError(p, "no such file")
+    if p.stat().st_size == 0:
+        raise MotionError(p, "empty file")
+    if ext == ".bvh" and labels is not None and not labels.cmu and (p.parent / CMU_INDEX_NAME).is_file():
+        load_labels([p.parent / CMU_INDEX_NAME], labels)
+    elif ext == ".bvh" and labels is None and (p.parent / CMU_INDEX_NAME).is_file():
+        labels = load_labels([p.parent / CMU_INDEX_NAME])
+    try:
+        motion = _loader(ext)(p, name=name)
+    except MotionError:
+        raise
+    except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, json.JSONDecodeError) as e:
+        raise MotionError(p, f"cannot read ({type(e).__name__}: {e})") from None
+    if labels is not None and not motion.labels:
+        motion.labels = labels.lookup(p, motion.duration_s)
+    return motion.validate()
