@@ -58,6 +58,14 @@ def smooth_motion(name: str = "smooth", frames: int = 90, fps: float = 30.0, see
     dof = amp * torch.sin(2 * math.pi * freq * t + phase)
     yaw = 0.4 * t[:, 0]
     root_rot = quat_from_yaw(yaw)
-    root = torch.stack((1.1 * t[:, 0], 0.2 * torch.sin(t[:, 0]), 0.95 + 0.02 * torch.sin(6 * t[:, 0])), -1)
-    return Motion(name, root.float(), local_rot_from_dof(root_rot, dof).float(), fps,
-                  source="synthetic", labels=[LabelSegment(0.0, (frames - 1) / fps, "walk")])
+    root = torch.stack(
+        (1.1 * t[:, 0], 0.2 * torch.sin(t[:, 0]), 0.95 + 0.02 * torch.sin(6 * t[:, 0])), -1
+    )
+    return Motion(
+        name,
+        root.float(),
+        local_rot_from_dof(root_rot, dof).float(),
+        fps,
+        source="synthetic",
+        labels=[LabelSegment(0.0, (frames - 1) / fps, "walk")],
+    )

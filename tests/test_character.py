@@ -23,7 +23,9 @@ def model():
 
 def test_dimensions(model):
     assert (model.nq, model.nv, model.nu, model.nbody) == (76, 75, 69, 25)
-    assert [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i + 1) for i in range(24)] == list(BODY_NAMES)
+    assert [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i + 1) for i in range(24)] == list(
+        BODY_NAMES
+    )
     names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(1, model.njnt)]
     assert names == list(DOF_NAMES)
     # qpos address of each hinge follows the documented layout
@@ -85,3 +87,24 @@ def test_standing_with_rest_pd_targets(model):
     heights = np.array(heights)
     assert np.abs(heights - z0).max() < 0.05
     assert data.xmat[1][8] > 0.95  # pelvis z axis still up
+
+
+def test_smpl_body_without_files_says_what_to_download(tmp_path):
+    from uniphys_rl.character.smpl_body import SmplFilesError, skeleton_from_smpl
+
+    with pytest.raises(SmplFilesError, match="smpl.is.tue.mpg.de"):
+        skeleton_from_smpl(tmp_path, betas=[0.0])
+    with pytest.raises(ValueError, match="gender"):
+        skeleton_from_smpl(tmp_path, betas=[0.0], gender="robot")
+
+
+def test_skeleton_with_offsets_scales_geoms():
+    sk = default_skeleton()
+    same = sk.with_offsets(sk.offsets(), name="copy")
+    assert same.bodies[1].geom.fromto == pytest.approx(sk.bodies[1].geom.fromto)
+    big = sk.with_offsets(sk.offsets() * 1.1, name="tall")
+    assert big.bodies[2].geom.fromto[5] == pytest.approx(
+        1.1 * sk.bodies[2].geom.fromto[5], rel=1e-3
+    )
+    model = build_model(HumanoidCfg(), big)
+    assert model.nq == 76

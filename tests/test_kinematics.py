@@ -43,7 +43,9 @@ def test_fk_matches_mujoco(model, seed):
     sign = np.sign((q * xq).sum(-1, keepdims=True))
     assert np.abs(q - sign * xq).max() < 1e-4
     # float32 too, at the stated tolerance
-    bp32, _ = forward_kinematics(root_pos.float(), local_rot_from_dof(root_rot.float(), dof_pos.float()))
+    bp32, _ = forward_kinematics(
+        root_pos.float(), local_rot_from_dof(root_rot.float(), dof_pos.float())
+    )
     assert np.abs(bp32.numpy() - data.xpos[1:]).max() < 1e-4
 
 

@@ -8,14 +8,23 @@ import torch
 from conftest import smooth_motion
 
 from uniphys_rl.character import build_model
-from uniphys_rl.motion import MotionError, MotionLib, ground_correct, prepare, resample, rotate_heading
+from uniphys_rl.motion import (
+    MotionError,
+    MotionLib,
+    ground_correct,
+    prepare,
+    resample,
+    rotate_heading,
+)
 from uniphys_rl.motion.library import LIBRARY_FORMAT
 from uniphys_rl.rotations import quat_apply, quat_from_yaw
 
 
 @pytest.fixture(scope="module")
 def lib():
-    return MotionLib.from_motions([smooth_motion("a", 90, 30.0, 0), smooth_motion("b", 240, 120.0, 1)])
+    return MotionLib.from_motions(
+        [smooth_motion("a", 90, 30.0, 0), smooth_motion("b", 240, 120.0, 1)]
+    )
 
 
 def test_library_layout(lib):
@@ -33,7 +42,9 @@ def test_query_at_frames_equals_stored_and_interpolates(lib):
     assert torch.allclose(st["dof_pos"][:4], f["dof_pos"][[0, 1, 10, 89]], atol=1e-6)
     assert torch.allclose(st["dof_pos"][4], f["dof_pos"][89])  # clamped to the end
     mid = lib.get_state(ids[:1], torch.tensor([10.5 / 30]))
-    assert torch.allclose(mid["root_pos"][0], 0.5 * (f["root_pos"][10] + f["root_pos"][11]), atol=1e-6)
+    assert torch.allclose(
+        mid["root_pos"][0], 0.5 * (f["root_pos"][10] + f["root_pos"][11]), atol=1e-6
+    )
 
 
 def test_state_is_mujoco_consistent(lib):
@@ -65,8 +76,11 @@ def test_heading_and_offset(lib):
     st = lib.get_state(ids, times, heading=yaw, offset=off)
     rotated = quat_apply(quat_from_yaw(yaw[1]).expand(24, 4), st["body_pos"][0]) + off[1]
     assert torch.allclose(st["body_pos"][1], rotated, atol=1e-5)
-    assert torch.allclose(st["body_lin_vel"][1], quat_apply(quat_from_yaw(yaw[1]).expand(24, 4),
-                                                            st["body_lin_vel"][0]), atol=1e-4)
+    assert torch.allclose(
+        st["body_lin_vel"][1],
+        quat_apply(quat_from_yaw(yaw[1]).expand(24, 4), st["body_lin_vel"][0]),
+        atol=1e-4,
+    )
 
 
 def test_ground_correction_and_resample():
@@ -92,7 +106,9 @@ def test_save_load_round_trip(tmp_path, lib):
     m = lib2.motion(1)
     assert m.num_frames == 61 and m.labels[0].text == "walk"
     ids, times = torch.tensor([0, 1]), torch.tensor([0.33, 1.2])
-    assert torch.allclose(lib.get_state(ids, times)["body_pos"], lib2.get_state(ids, times)["body_pos"])
+    assert torch.allclose(
+        lib.get_state(ids, times)["body_pos"], lib2.get_state(ids, times)["body_pos"]
+    )
     with pytest.raises(FileExistsError):
         lib.save(path)
     lib.save(path, overwrite=True)

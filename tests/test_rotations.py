@@ -13,23 +13,28 @@ def _rand_quat(n, dtype=torch.float64):
 
 
 def _same_rot(a, b, tol=1e-9):
-    return torch.allclose(R.quat_positive_w(a), R.quat_positive_w(b), atol=tol) or (
-        (a * b).sum(-1).abs() > 1 - tol
-    ).all()
+    return (
+        torch.allclose(R.quat_positive_w(a), R.quat_positive_w(b), atol=tol)
+        or ((a * b).sum(-1).abs() > 1 - tol).all()
+    )
 
 
 def test_matrix_round_trip():
     q = _rand_quat(1000)
     assert _same_rot(R.matrix_to_quat(R.quat_to_matrix(q)), q)
     m = R.quat_to_matrix(q)
-    assert torch.allclose(m @ m.transpose(-1, -2), torch.eye(3, dtype=q.dtype).expand_as(m), atol=1e-12)
+    assert torch.allclose(
+        m @ m.transpose(-1, -2), torch.eye(3, dtype=q.dtype).expand_as(m), atol=1e-12
+    )
     assert torch.allclose(torch.linalg.det(m), torch.ones(1000, dtype=q.dtype))
 
 
 def test_apply_matches_matrix_and_composition():
     q1, q2 = _rand_quat(200), _rand_quat(200)
     v = torch.randn(200, 3, dtype=torch.float64)
-    assert torch.allclose(R.quat_apply(q1, v), (R.quat_to_matrix(q1) @ v[..., None])[..., 0], atol=1e-12)
+    assert torch.allclose(
+        R.quat_apply(q1, v), (R.quat_to_matrix(q1) @ v[..., None])[..., 0], atol=1e-12
+    )
     lhs = R.quat_apply(R.quat_mul(q1, q2), v)
     assert torch.allclose(lhs, R.quat_apply(q1, R.quat_apply(q2, v)), atol=1e-12)
     assert torch.allclose(R.quat_apply_inverse(q1, R.quat_apply(q1, v)), v, atol=1e-12)
@@ -37,7 +42,12 @@ def test_apply_matches_matrix_and_composition():
 
 def test_axis_angle_round_trip_and_small_angles():
     aa = torch.randn(500, 3, dtype=torch.float64)
-    aa = aa / aa.norm(dim=-1, keepdim=True) * torch.rand(500, 1, dtype=torch.float64) * (math.pi - 1e-3)
+    aa = (
+        aa
+        / aa.norm(dim=-1, keepdim=True)
+        * torch.rand(500, 1, dtype=torch.float64)
+        * (math.pi - 1e-3)
+    )
     assert torch.allclose(R.quat_to_axis_angle(R.axis_angle_to_quat(aa)), aa, atol=1e-9)
     tiny = torch.full((4, 3), 1e-9, dtype=torch.float64)
     assert torch.allclose(R.quat_to_axis_angle(R.axis_angle_to_quat(tiny)), tiny, atol=1e-15)

@@ -45,10 +45,14 @@ def _unique(name: str, seen: set[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("sources", nargs="+", help="motion files or folders, or 'demo'")
     ap.add_argument("--out", required=True, help="motion library folder to write")
-    ap.add_argument("--labels", nargs="*", default=[], help="BABEL .json, HumanML3D .txt/folder, CMU index")
+    ap.add_argument(
+        "--labels", nargs="*", default=[], help="BABEL .json, HumanML3D .txt/folder, CMU index"
+    )
     ap.add_argument("--fps", type=float, default=30.0, help="library frame rate (default 30)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing library at --out")
     ap.add_argument("--no-ground", action="store_true", help="skip the ground-height correction")
@@ -82,9 +86,16 @@ def main(argv: list[str] | None = None) -> int:
                 m = prepare(m, fps=args.fps, fix_ground=not args.no_ground)
                 q = foot_metrics(m)
                 motions.append(m)
-                rows.append({"clip": m.name, "frames": m.num_frames, "seconds": round(m.duration_s, 2),
-                             "label": (m.labels[0].text if m.labels else ""), **q,
-                             **{k: v for k, v in m.meta.items() if k.startswith("bone_err")}})
+                rows.append(
+                    {
+                        "clip": m.name,
+                        "frames": m.num_frames,
+                        "seconds": round(m.duration_s, 2),
+                        "label": (m.labels[0].text if m.labels else ""),
+                        **q,
+                        **{k: v for k, v in m.meta.items() if k.startswith("bone_err")},
+                    }
+                )
         except MotionError as e:
             failures.append((Path(str(item)), e.problem))
         except Exception as e:  # one bad file never stops the import
@@ -92,10 +103,14 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - t0
 
     if rows:
-        print(f"\n{'clip':32s} {'frames':>6s} {'sec':>6s} {'m/s':>5s} {'pen cm':>6s} {'stance cm':>9s}  label")
+        print(
+            f"\n{'clip':32s} {'frames':>6s} {'sec':>6s} {'m/s':>5s} {'pen cm':>6s} {'stance cm':>9s}  label"
+        )
         for r in rows:
-            print(f"{r['clip'][:32]:32s} {r['frames']:6d} {r['seconds']:6.2f} {r['speed_mps']:5.2f} "
-                  f"{100 * r['penetration_m']:6.2f} {100 * r['stance_height_p95_m']:9.2f}  {r['label'][:40]}")
+            print(
+                f"{r['clip'][:32]:32s} {r['frames']:6d} {r['seconds']:6.2f} {r['speed_mps']:5.2f} "
+                f"{100 * r['penetration_m']:6.2f} {100 * r['stance_height_p95_m']:9.2f}  {r['label'][:40]}"
+            )
     for path, why in failures:
         print(f"FAILED {path}: {why}", file=sys.stderr)
     if not motions:
@@ -103,11 +118,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     MotionLib.write(motions, out, fps=args.fps, process=False, overwrite=args.overwrite)
     minutes = sum(m.duration_s for m in motions) / 60
-    print(f"\nwrote {out}: {len(motions)} clips, {minutes:.2f} min of motion, {len(failures)} failed, "
-          f"{elapsed:.1f} s ({elapsed / max(minutes, 1e-9):.1f} s per minute of motion)")
+    print(
+        f"\nwrote {out}: {len(motions)} clips, {minutes:.2f} min of motion, {len(failures)} failed, "
+        f"{elapsed:.1f} s ({elapsed / max(minutes, 1e-9):.1f} s per minute of motion)"
+    )
     if args.json:
-        Path(args.json).write_text(json.dumps({"clips": rows, "failed": [[str(p), w] for p, w in failures]},
-                                              indent=1))
+        Path(args.json).write_text(
+            json.dumps({"clips": rows, "failed": [[str(p), w] for p, w in failures]}, indent=1)
+        )
     return 1 if failures else 0
 
 

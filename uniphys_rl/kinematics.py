@@ -144,10 +144,15 @@ def velocity_kinematics(
         a = euler[..., i - 1, :]
         r = rate[..., i - 1, :]
         q_p = body_rot[..., p, :]
-        qx = euler_xyz_to_quat(torch.stack((a[..., 0], torch.zeros_like(a[..., 0]),
-                                            torch.zeros_like(a[..., 0])), -1))
-        qxy = euler_xyz_to_quat(torch.stack((a[..., 0], a[..., 1], torch.zeros_like(a[..., 0])), -1))
-        w_local = (r[..., 0:1] * ex + r[..., 1:2] * quat_apply(qx, ey) + r[..., 2:3] * quat_apply(qxy, ez))
+        qx = euler_xyz_to_quat(
+            torch.stack((a[..., 0], torch.zeros_like(a[..., 0]), torch.zeros_like(a[..., 0])), -1)
+        )
+        qxy = euler_xyz_to_quat(
+            torch.stack((a[..., 0], a[..., 1], torch.zeros_like(a[..., 0])), -1)
+        )
+        w_local = (
+            r[..., 0:1] * ex + r[..., 1:2] * quat_apply(qx, ey) + r[..., 2:3] * quat_apply(qxy, ez)
+        )
         w = ang[p] + quat_apply(q_p, w_local)
         v = lin[p] + torch.linalg.cross(ang[p], body_pos[..., i, :] - body_pos[..., p, :], dim=-1)
         lin.append(v)
@@ -189,13 +194,18 @@ def dof_from_local_rot(local_rot: torch.Tensor, time_dim: int | None = None) -> 
     return out.movedim(0, time_dim).flatten(-2)
 
 
-def qpos_from_state(root_pos: torch.Tensor, root_rot: torch.Tensor, dof_pos: torch.Tensor) -> torch.Tensor:
+def qpos_from_state(
+    root_pos: torch.Tensor, root_rot: torch.Tensor, dof_pos: torch.Tensor
+) -> torch.Tensor:
     """MuJoCo ``qpos (..., 76)``."""
     return torch.cat((root_pos, root_rot, dof_pos), dim=-1)
 
 
 def qvel_from_state(
-    root_rot: torch.Tensor, root_lin_vel: torch.Tensor, root_ang_vel: torch.Tensor, dof_vel: torch.Tensor
+    root_rot: torch.Tensor,
+    root_lin_vel: torch.Tensor,
+    root_ang_vel: torch.Tensor,
+    dof_vel: torch.Tensor,
 ) -> torch.Tensor:
     """MuJoCo ``qvel (..., 75)``: the free joint's angular velocity goes into the body frame."""
     return torch.cat((root_lin_vel, quat_apply_inverse(root_rot, root_ang_vel), dof_vel), dim=-1)
@@ -208,7 +218,9 @@ def state_from_qpos(qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tor
     return qpos[..., :3], qpos[..., 3:7], qpos[..., 7:]
 
 
-def foot_points(body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None) -> torch.Tensor:
+def foot_points(
+    body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None
+) -> torch.Tensor:
     """World positions of the 8 corners of each foot box ``(..., 4, 8, 3)``.
 
     Feet in order ``FOOT_BODIES`` = (L_Ankle, L_Toe, R_Ankle, R_Toe).
@@ -217,10 +229,13 @@ def foot_points(body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skelet
     p = body_pos[..., st.foot_ids, :]  # (..., 4, 3)
     q = body_rot[..., st.foot_ids, :]  # (..., 4, 4)
     corners = st.foot_corners  # (4, 8, 3)
-    return p[..., None, :] + quat_apply(q[..., None, :].expand(*q.shape[:-1], 8, 4),
-                                        corners.expand(*q.shape[:-2], 4, 8, 3))
+    return p[..., None, :] + quat_apply(
+        q[..., None, :].expand(*q.shape[:-1], 8, 4), corners.expand(*q.shape[:-2], 4, 8, 3)
+    )
 
 
-def lowest_foot_height(body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None) -> torch.Tensor:
+def lowest_foot_height(
+    body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None
+) -> torch.Tensor:
     """Height of the lowest corner of each foot box ``(..., 4)`` (L_Ankle, L_Toe, R_Ankle, R_Toe)."""
     return foot_points(body_pos, body_rot, skeleton)[..., 2].amin(-1)

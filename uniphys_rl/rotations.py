@@ -185,10 +185,12 @@ def quat_from_two_vectors(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     # antiparallel: rotate by pi about any axis orthogonal to a
     anti = (1.0 + dot).squeeze(-1) < 1e-6
     if anti.any():
-        ortho = torch.linalg.cross(a, torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype, device=a.device)
-                                   .expand_as(a), dim=-1)
-        alt = torch.linalg.cross(a, torch.tensor([0.0, 1.0, 0.0], dtype=a.dtype, device=a.device)
-                                 .expand_as(a), dim=-1)
+        ortho = torch.linalg.cross(
+            a, torch.tensor([1.0, 0.0, 0.0], dtype=a.dtype, device=a.device).expand_as(a), dim=-1
+        )
+        alt = torch.linalg.cross(
+            a, torch.tensor([0.0, 1.0, 0.0], dtype=a.dtype, device=a.device).expand_as(a), dim=-1
+        )
         ortho = torch.where(ortho.norm(dim=-1, keepdim=True) < 1e-6, alt, ortho)
         q_pi = torch.cat((torch.zeros_like(dot), F.normalize(ortho, dim=-1)), dim=-1)
         q = torch.where(anti[..., None], q_pi, q)

@@ -20,8 +20,23 @@ from .skeleton import (
 )
 
 __all__ = [
-    "BODY_NAMES", "DOF_NAMES", "FOOT_BODIES", "KNEE_BODIES", "MJCF_TO_SMPL", "NUM_BODIES",
-    "NUM_DOFS", "NUM_JOINTS", "SMPL_JOINT_NAMES", "SMPL_PARENTS", "SMPL_TO_MJCF", "BodySpec",
-    "GeomSpec", "Skeleton", "default_skeleton", "CONTACT_EXCLUDES", "HumanoidCfg", "build_mjcf",
+    "BODY_NAMES",
+    "DOF_NAMES",
+    "FOOT_BODIES",
+    "KNEE_BODIES",
+    "MJCF_TO_SMPL",
+    "NUM_BODIES",
+    "NUM_DOFS",
+    "NUM_JOINTS",
+    "SMPL_JOINT_NAMES",
+    "SMPL_PARENTS",
+    "SMPL_TO_MJCF",
+    "BodySpec",
+    "GeomSpec",
+    "Skeleton",
+    "default_skeleton",
+    "CONTACT_EXCLUDES",
+    "HumanoidCfg",
+    "build_mjcf",
     "build_model",
 ]

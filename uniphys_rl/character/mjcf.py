@@ -91,37 +91,96 @@ def build_mjcf(cfg: HumanoidCfg = HumanoidCfg(), skeleton: Skeleton | None = Non
     root = ET.Element("mujoco", model=f"uniphys_{sk.name}")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     ET.SubElement(
-        root, "option", timestep=f"{cfg.timestep:.10g}", integrator=cfg.integrator,
-        iterations=str(cfg.solver_iterations), ls_iterations=str(cfg.ls_iterations),
+        root,
+        "option",
+        timestep=f"{cfg.timestep:.10g}",
+        integrator=cfg.integrator,
+        iterations=str(cfg.solver_iterations),
+        ls_iterations=str(cfg.ls_iterations),
     )
     ET.SubElement(root, "size", memory="8M")
     default = ET.SubElement(root, "default")
     ET.SubElement(
-        default, "joint", type="hinge", armature=f"{cfg.armature:g}", damping=f"{cfg.joint_damping:g}",
+        default,
+        "joint",
+        type="hinge",
+        armature=f"{cfg.armature:g}",
+        damping=f"{cfg.joint_damping:g}",
         limited="false",
     )
-    ET.SubElement(default, "geom", contype="1", conaffinity="1", condim="3",
-                  friction=f"{cfg.floor_friction:g} 0.005 0.0001", rgba="0.85 0.6 0.45 1")
-    ET.SubElement(default, "position", forcelimited="true",
-                  forcerange=f"{-cfg.torque_limit:g} {cfg.torque_limit:g}")
+    ET.SubElement(
+        default,
+        "geom",
+        contype="1",
+        conaffinity="1",
+        condim="3",
+        friction=f"{cfg.floor_friction:g} 0.005 0.0001",
+        rgba="0.85 0.6 0.45 1",
+    )
+    ET.SubElement(
+        default,
+        "position",
+        forcelimited="true",
+        forcerange=f"{-cfg.torque_limit:g} {cfg.torque_limit:g}",
+    )
 
     asset = ET.SubElement(root, "asset")
-    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="512", height="512",
-                  rgb1="0.32 0.36 0.42", rgb2="0.22 0.25 0.3")
-    ET.SubElement(asset, "material", name="grid", texture="grid", texrepeat="1 1", texuniform="true",
-                  reflectance="0.1")
-    ET.SubElement(asset, "texture", name="sky", type="skybox", builtin="gradient", rgb1="0.6 0.7 0.8",
-                  rgb2="0.15 0.2 0.25", width="256", height="256")
+    ET.SubElement(
+        asset,
+        "texture",
+        name="grid",
+        type="2d",
+        builtin="checker",
+        width="512",
+        height="512",
+        rgb1="0.32 0.36 0.42",
+        rgb2="0.22 0.25 0.3",
+    )
+    ET.SubElement(
+        asset,
+        "material",
+        name="grid",
+        texture="grid",
+        texrepeat="1 1",
+        texuniform="true",
+        reflectance="0.1",
+    )
+    ET.SubElement(
+        asset,
+        "texture",
+        name="sky",
+        type="skybox",
+        builtin="gradient",
+        rgb1="0.6 0.7 0.8",
+        rgb2="0.15 0.2 0.25",
+        width="256",
+        height="256",
+    )
 
     visual = ET.SubElement(root, "visual")
     ET.SubElement(visual, "global", offwidth="1920", offheight="1080")
     ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.5 0.5 0.5")
 
     world = ET.SubElement(root, "worldbody")
-    ET.SubElement(world, "light", name="sun", pos="0 0 6", dir="0 0 -1", directional="true",
-                  diffuse="0.6 0.6 0.6")
-    ET.SubElement(world, "geom", name="floor", type="plane", size="100 100 0.1", material="grid",
-                  friction=f"{cfg.floor_friction:g} 0.005 0.0001", rgba="1 1 1 1")
+    ET.SubElement(
+        world,
+        "light",
+        name="sun",
+        pos="0 0 6",
+        dir="0 0 -1",
+        directional="true",
+        diffuse="0.6 0.6 0.6",
+    )
+    ET.SubElement(
+        world,
+        "geom",
+        name="floor",
+        type="plane",
+        size="100 100 0.1",
+        material="grid",
+        friction=f"{cfg.floor_friction:g} 0.005 0.0001",
+        rgba="1 1 1 1",
+    )
 
     elems: dict[str, ET.Element] = {}
     for b in sk.bodies:
@@ -151,12 +210,20 @@ def build_mjcf(cfg: HumanoidCfg = HumanoidCfg(), skeleton: Skeleton | None = Non
     act = ET.SubElement(root, "actuator")
     for b in sk.bodies[1:]:
         for ax in "xyz":
-            ET.SubElement(act, "position", name=f"{b.name}_{ax}", joint=f"{b.name}_{ax}",
-                          kp=f"{b.kp:g}", kv=f"{b.kd:g}")
+            ET.SubElement(
+                act,
+                "position",
+                name=f"{b.name}_{ax}",
+                joint=f"{b.name}_{ax}",
+                kp=f"{b.kp:g}",
+                kv=f"{b.kd:g}",
+            )
     ET.indent(root)
     return ET.tostring(root, encoding="unicode")
 
 
-def build_model(cfg: HumanoidCfg = HumanoidCfg(), skeleton: Skeleton | None = None) -> mujoco.MjModel:
+def build_model(
+    cfg: HumanoidCfg = HumanoidCfg(), skeleton: Skeleton | None = None
+) -> mujoco.MjModel:
     """Compile the humanoid into an ``MjModel``."""
     return mujoco.MjModel.from_xml_string(build_mjcf(cfg, skeleton))

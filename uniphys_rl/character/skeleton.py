@@ -205,11 +205,16 @@ class Skeleton:
         new = []
         old_off = self.offsets()
         off = torch.as_tensor(offsets, dtype=torch.float32)
-        children = {i: [c for c, p in enumerate(self.parents) if p == i] for i in range(len(self.bodies))}
+        children = {
+            i: [c for c, p in enumerate(self.parents) if p == i] for i in range(len(self.bodies))
+        }
         for i, b in enumerate(self.bodies):
             kids = children[i]
             if kids:
-                s = float(sum(off[c].norm() for c in kids) / max(sum(old_off[c].norm() for c in kids), 1e-9))
+                s = float(
+                    sum(off[c].norm() for c in kids)
+                    / max(sum(old_off[c].norm() for c in kids), 1e-9)
+                )
             else:
                 s = float(off[i].norm() / max(old_off[i].norm(), 1e-9))
             g = b.geom

@@ -7,7 +7,17 @@ from .processing import FRAME_KEYS, ground_correct, motion_frames, prepare, resa
 from .quality import foot_metrics
 
 __all__ = [
-    "LabelSegment", "Motion", "MotionError", "MotionLib", "FRAME_KEYS", "ground_correct",
-    "motion_frames", "prepare", "resample", "rotate_heading", "foot_metrics", "demo_motions",
+    "LabelSegment",
+    "Motion",
+    "MotionError",
+    "MotionLib",
+    "FRAME_KEYS",
+    "ground_correct",
+    "motion_frames",
+    "prepare",
+    "resample",
+    "rotate_heading",
+    "foot_metrics",
+    "demo_motions",
     "DEMO_CLIPS",
 ]

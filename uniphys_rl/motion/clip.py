@@ -99,9 +99,14 @@ class Motion:
         if not (self.fps > 0 and self.fps < 10000):
             raise MotionError(src, f"frame rate must be positive, got {self.fps}")
         if not torch.isfinite(self.root_pos).all() or not torch.isfinite(self.local_rot).all():
-            bad = (~torch.isfinite(self.root_pos)).any(-1) | (~torch.isfinite(self.local_rot)).flatten(1).any(-1)
-            raise MotionError(src, f"NaN or infinite values in {int(bad.sum())} of {T} frames "
-                                   f"(first at frame {int(bad.nonzero()[0, 0])})")
+            bad = (~torch.isfinite(self.root_pos)).any(-1) | (
+                ~torch.isfinite(self.local_rot)
+            ).flatten(1).any(-1)
+            raise MotionError(
+                src,
+                f"NaN or infinite values in {int(bad.sum())} of {T} frames "
+                f"(first at frame {int(bad.nonzero()[0, 0])})",
+            )
         n = self.local_rot.norm(dim=-1)
         if ((n - 1).abs() > 1e-3).any():
             raise MotionError(src, "local_rot holds quaternions that are not unit length")
@@ -109,7 +114,9 @@ class Motion:
             if not seg.text.strip():
                 raise MotionError(src, "empty text label")
             if seg.end_s < seg.start_s:
-                raise MotionError(src, f"label {seg.text!r} ends ({seg.end_s}) before it starts ({seg.start_s})")
+                raise MotionError(
+                    src, f"label {seg.text!r} ends ({seg.end_s}) before it starts ({seg.start_s})"
+                )
         return self
 
     def label_at(self, t_s: float) -> str | None:

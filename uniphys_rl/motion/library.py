@@ -78,8 +78,12 @@ class MotionLib:
             raise MotionError(None, "a motion library needs at least one clip")
         # device-resident sampling state: plain tensors (memmaps are paged in on first use)
         self._frames = {k: frames[k].as_subclass(torch.Tensor).to(self.device) for k in FRAME_KEYS}
-        self.starts = torch.tensor([c["start"] for c in clips], dtype=torch.long, device=self.device)
-        self.lengths = torch.tensor([c["num_frames"] for c in clips], dtype=torch.long, device=self.device)
+        self.starts = torch.tensor(
+            [c["start"] for c in clips], dtype=torch.long, device=self.device
+        )
+        self.lengths = torch.tensor(
+            [c["num_frames"] for c in clips], dtype=torch.long, device=self.device
+        )
         self.durations = (self.lengths - 1).float() / self.fps
         self.weights = torch.ones(len(clips), device=self.device)
 
@@ -109,7 +113,9 @@ class MotionLib:
         """Write a library folder atomically (a temporary folder renamed when complete)."""
         path = Path(path)
         if path.exists() and not overwrite:
-            raise FileExistsError(f"{path}: exists (pass overwrite=True / --overwrite to replace it)")
+            raise FileExistsError(
+                f"{path}: exists (pass overwrite=True / --overwrite to replace it)"
+            )
         frames, clips = _collect(motions, fps, skeleton, process)
         _write_folder(path, frames, clips, fps, skeleton or default_skeleton())
         return path
@@ -119,7 +125,9 @@ class MotionLib:
         path = Path(path)
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path}: exists (pass overwrite=True to replace it)")
-        frames = TensorDict({k: v.cpu() for k, v in self._frames.items()}, batch_size=[self.num_frames])
+        frames = TensorDict(
+            {k: v.cpu() for k, v in self._frames.items()}, batch_size=[self.num_frames]
+        )
         _write_folder(path, frames, self.clips, self.fps, self.skeleton)
         return path
 
@@ -142,7 +150,9 @@ class MotionLib:
             raise MotionError(index, f"unknown format {info.get('format')!r}")
         sk = skeleton or default_skeleton()
         if info.get("skeleton") != sk.name:
-            raise MotionError(index, f"library is for skeleton {info.get('skeleton')!r}, not {sk.name!r}")
+            raise MotionError(
+                index, f"library is for skeleton {info.get('skeleton')!r}, not {sk.name!r}"
+            )
         frames = TensorDict.load_memmap(path / "frames")
         missing = [k for k in FRAME_KEYS if k not in frames.keys()]
         if missing:
@@ -166,7 +176,9 @@ class MotionLib:
         for i, c in enumerate(self.clips):
             if c["name"] == name:
                 return i
-        raise KeyError(f"no clip named {name!r} (have {len(self.clips)}: {', '.join(self.names[:8])}...)")
+        raise KeyError(
+            f"no clip named {name!r} (have {len(self.clips)}: {', '.join(self.names[:8])}...)"
+        )
 
     def labels(self, motion_id: int) -> list[LabelSegment]:
         return [LabelSegment.from_dict(d) for d in self.clips[motion_id].get("labels", [])]
@@ -194,17 +206,28 @@ class MotionLib:
         f = self.clip_frames(motion_id)
         c = self.clips[motion_id]
         return Motion(
-            name=c["name"], root_pos=f["root_pos"].cpu().clone(),
-            local_rot=local_rot_from_dof(f["root_rot"], f["dof_pos"]).cpu(), fps=self.fps,
-            source=c.get("source", ""), labels=self.labels(motion_id), meta=dict(c.get("meta", {})),
+            name=c["name"],
+            root_pos=f["root_pos"].cpu().clone(),
+            local_rot=local_rot_from_dof(f["root_rot"], f["dof_pos"]).cpu(),
+            fps=self.fps,
+            source=c.get("source", ""),
+            labels=self.labels(motion_id),
+            meta=dict(c.get("meta", {})),
         )
 
     # ----------------------------------------------------------------------------- sampling
     def set_weights(self, weights: torch.Tensor) -> None:
         """Clip sampling weights ``(num_motions,)`` (non-negative, not all zero)."""
         w = torch.as_tensor(weights, dtype=torch.float32, device=self.device)
-        if w.shape != (self.num_motions,) or (w < 0).any() or not torch.isfinite(w).all() or w.sum() <= 0:
-            raise ValueError(f"weights must be ({self.num_motions},), finite, >= 0 and not all zero")
+        if (
+            w.shape != (self.num_motions,)
+            or (w < 0).any()
+            or not torch.isfinite(w).all()
+            or w.sum() <= 0
+        ):
+            raise ValueError(
+                f"weights must be ({self.num_motions},), finite, >= 0 and not all zero"
+            )
         self.weights = w
 
     def sample_motions(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -212,7 +235,10 @@ class MotionLib:
         return torch.multinomial(self.weights, n, replacement=True, generator=generator)
 
     def sample_times(
-        self, motion_ids: torch.Tensor, truncate_s: float = 0.0, generator: torch.Generator | None = None
+        self,
+        motion_ids: torch.Tensor,
+        truncate_s: float = 0.0,
+        generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Uniform start times ``(n,)`` in ``[0, duration - truncate_s]`` of each clip."""
         u = torch.rand(motion_ids.shape, device=self.device, generator=generator)
@@ -275,20 +301,32 @@ class MotionLib:
             fr["root_pos"], local_rot_from_dof(fr["root_rot"], fr["dof_pos"]), self.skeleton
         )
         lin, ang = velocity_kinematics(
-            body_pos, body_rot, fr["dof_pos"], fr["root_lin_vel"], fr["root_ang_vel"], fr["dof_vel"],
+            body_pos,
+            body_rot,
+            fr["dof_pos"],
+            fr["root_lin_vel"],
+            fr["root_ang_vel"],
+            fr["dof_vel"],
             self.skeleton,
         )
         fr.update(
-            body_pos=body_pos, body_rot=body_rot, body_lin_vel=lin, body_ang_vel=ang,
+            body_pos=body_pos,
+            body_rot=body_rot,
+            body_lin_vel=lin,
+            body_ang_vel=ang,
             foot_height=lowest_foot_height(body_pos, body_rot, self.skeleton),
             qpos=qpos_from_state(fr["root_pos"], fr["root_rot"], fr["dof_pos"]),
-            qvel=qvel_from_state(fr["root_rot"], fr["root_lin_vel"], fr["root_ang_vel"], fr["dof_vel"]),
+            qvel=qvel_from_state(
+                fr["root_rot"], fr["root_lin_vel"], fr["root_ang_vel"], fr["dof_vel"]
+            ),
         )
         return TensorDict(fr, batch_size=[motion_ids.shape[0]], device=self.device)
 
     def __repr__(self) -> str:
-        return (f"MotionLib({self.num_motions} clips, {self.num_frames} frames, "
-                f"{self.total_duration_s() / 60:.1f} min at {self.fps:g} fps, device={self.device})")
+        return (
+            f"MotionLib({self.num_motions} clips, {self.num_frames} frames, "
+            f"{self.total_duration_s() / 60:.1f} min at {self.fps:g} fps, device={self.device})"
+        )
 
 
 def _collect(motions: Iterable[Motion], fps: float, skeleton: Skeleton | None, process: bool):
@@ -307,10 +345,16 @@ def _collect(motions: Iterable[Motion], fps: float, skeleton: Skeleton | None, p
         f = motion_frames(m)
         for k in FRAME_KEYS:
             parts[k].append(f[k])
-        clips.append({
-            "name": m.name, "start": start, "num_frames": m.num_frames, "source": m.source,
-            "labels": [s.to_dict() for s in m.labels], "meta": m.meta,
-        })
+        clips.append(
+            {
+                "name": m.name,
+                "start": start,
+                "num_frames": m.num_frames,
+                "source": m.source,
+                "labels": [s.to_dict() for s in m.labels],
+                "meta": m.meta,
+            }
+        )
         start += m.num_frames
     if not clips:
         raise MotionError(None, "no clips to put in the library")
@@ -318,15 +362,21 @@ def _collect(motions: Iterable[Motion], fps: float, skeleton: Skeleton | None, p
     return frames, clips
 
 
-def _write_folder(path: Path, frames: TensorDict, clips: list[dict], fps: float, skeleton: Skeleton):
+def _write_folder(
+    path: Path, frames: TensorDict, clips: list[dict], fps: float, skeleton: Skeleton
+):
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
         frames.memmap(tmp / "frames")
         info = {
-            "format": LIBRARY_FORMAT, "version": LIBRARY_VERSION, "skeleton": skeleton.name,
-            "fps": fps, "num_frames": int(frames.batch_size[0]),
-            "frame_keys": {k: [w] for k, w in FRAME_KEYS.items()}, "clips": clips,
+            "format": LIBRARY_FORMAT,
+            "version": LIBRARY_VERSION,
+            "skeleton": skeleton.name,
+            "fps": fps,
+            "num_frames": int(frames.batch_size[0]),
+            "frame_keys": {k: [w] for k, w in FRAME_KEYS.items()},
+            "clips": clips,
         }
         (tmp / "library.json").write_text(json.dumps(info, indent=1))
         if path.exists():

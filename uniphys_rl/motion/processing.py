@@ -76,7 +76,11 @@ def rotate_heading(motion: Motion, yaw: float, pivot_first_frame: bool = True) -
     Rotates about the first frame's root (``pivot_first_frame``) or the world origin.
     """
     q = quat_from_yaw(torch.tensor(yaw, dtype=motion.root_pos.dtype))
-    pivot = motion.root_pos[0].clone() if pivot_first_frame else torch.zeros(3, dtype=motion.root_pos.dtype)
+    pivot = (
+        motion.root_pos[0].clone()
+        if pivot_first_frame
+        else torch.zeros(3, dtype=motion.root_pos.dtype)
+    )
     pivot[2] = 0
     root = quat_apply(q.expand(motion.num_frames, 4), motion.root_pos - pivot) + pivot
     rot = motion.local_rot.clone()

@@ -60,7 +60,9 @@ def foot_metrics(
     motion: Motion, stance_speed: float = 0.25, min_stance_frames: int = 3, skeleton=None
 ) -> dict[str, float]:
     """Foot-contact and speed statistics of a clip (metres, m/s); see the module docstring."""
-    body_pos, body_rot = forward_kinematics(motion.root_pos.float(), motion.local_rot.float(), skeleton)
+    body_pos, body_rot = forward_kinematics(
+        motion.root_pos.float(), motion.local_rot.float(), skeleton
+    )
     st = skeleton_tensors(skeleton, body_pos)
     heights = lowest_foot_height(body_pos, body_rot, skeleton)  # (T, 4)
     origins = body_pos[:, st.foot_ids]  # (T, 4, 3)

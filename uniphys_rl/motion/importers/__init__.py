@@ -102,7 +102,9 @@ class LabelIndex:
     @staticmethod
     def _fill(segs: list[LabelSegment], duration_s: float) -> list[LabelSegment]:
         # a segment with end < 0 means "to the end of the clip"
-        return [LabelSegment(s.start_s, duration_s if s.end_s < 0 else s.end_s, s.text) for s in segs]
+        return [
+            LabelSegment(s.start_s, duration_s if s.end_s < 0 else s.end_s, s.text) for s in segs
+        ]
 
 
 def _norm(key: str) -> str:
@@ -139,7 +141,9 @@ def load_labels(paths: Iterable[str | Path], index: LabelIndex | None = None) ->
 
             index.add(p.stem, load_humanml3d_text(p))
         else:
-            raise MotionError(p, "unknown label file (expected BABEL .json, HumanML3D .txt, CMU index)")
+            raise MotionError(
+                p, "unknown label file (expected BABEL .json, HumanML3D .txt, CMU index)"
+            )
     return index
 
 
@@ -151,7 +155,9 @@ def _is_cmu_index(p: Path) -> bool:
     return "Carnegie-Mellon" in head or "mocap.cs.cmu.edu" in head
 
 
-def load_motion(path: str | Path, labels: LabelIndex | None = None, name: str | None = None) -> Motion:
+def load_motion(
+    path: str | Path, labels: LabelIndex | None = None, name: str | None = None
+) -> Motion:
     """Load one motion file by extension; labels from ``labels`` when it knows the file.
 
     Raises:
@@ -160,12 +166,19 @@ def load_motion(path: str | Path, labels: LabelIndex | None = None, name: str | 
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in MOTION_EXTENSIONS:
-        raise MotionError(p, f"unknown extension {ext or '(none)'!r} (known: {', '.join(MOTION_EXTENSIONS)})")
+        raise MotionError(
+            p, f"unknown extension {ext or '(none)'!r} (known: {', '.join(MOTION_EXTENSIONS)})"
+        )
     if not p.is_file():
         raise MotionError(p, "no such file")
     if p.stat().st_size == 0:
         raise MotionError(p, "empty file")
-    if ext == ".bvh" and labels is not None and not labels.cmu and (p.parent / CMU_INDEX_NAME).is_file():
+    if (
+        ext == ".bvh"
+        and labels is not None
+        and not labels.cmu
+        and (p.parent / CMU_INDEX_NAME).is_file()
+    ):
         load_labels([p.parent / CMU_INDEX_NAME], labels)
     elif ext == ".bvh" and labels is None and (p.parent / CMU_INDEX_NAME).is_file():
         labels = load_labels([p.parent / CMU_INDEX_NAME])
@@ -173,7 +186,15 @@ def load_motion(path: str | Path, labels: LabelIndex | None = None, name: str | 
         motion = _loader(ext)(p, name=name)
     except MotionError:
         raise
-    except (OSError, ValueError, KeyError, IndexError, TypeError, EOFError, json.JSONDecodeError) as e:
+    except (
+        OSError,
+        ValueError,
+        KeyError,
+        IndexError,
+        TypeError,
+        EOFError,
+        json.JSONDecodeError,
+    ) as e:
         raise MotionError(p, f"cannot read ({type(e).__name__}: {e})") from None
     if labels is not None and not motion.labels:
         motion.labels = labels.lookup(p, motion.duration_s)
