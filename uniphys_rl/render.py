@@ -24,6 +24,7 @@ import math
 import os
 import platform
 import sys
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
@@ -68,7 +69,11 @@ def _backend_candidates() -> tuple[str, ...]:
         name = _USER_MUJOCO_GL.strip().lower()
         if name in ("disable", "disabled", "off", "false", "0"):
             raise RuntimeError(f"rendering is disabled (MUJOCO_GL={_USER_MUJOCO_GL})")
-        return ("glfw",) if name in ("glx", "glfw", "enable", "enabled", "on", "true", "1") else (name,)
+        return (
+            ("glfw",)
+            if name in ("glx", "glfw", "enable", "enabled", "on", "true", "1")
+            else (name,)
+        )
     system = platform.system()
     if system == "Linux":
         return ("egl", "osmesa")
@@ -94,10 +99,15 @@ def _try_backend(name: str) -> type:
     pyopengl_platform = os.environ.get("PYOPENGL_PLATFORM")
     had_opengl = "OpenGL" in sys.modules
     try:
-        cls = importlib.import_module(f"mujoco.{name}").GLContext
-        ctx = cls(16, 16)
-        ctx.make_current()
-        ctx.free()
+        with warnings.catch_warnings():  # glfw warns (no display) instead of raising
+            warnings.simplefilter("ignore")
+            cls = importlib.import_module(f"mujoco.{name}").GLContext
+            ctx = cls(16, 16)
+            try:
+                ctx.make_current()
+                mujoco.MjrContext(mujoco.MjModel.from_xml_string("<mujoco/>"), 100).free()
+            finally:
+                ctx.free()
         return cls
     except Exception:
         _forget_gl_modules(name, pyopengl_platform, had_opengl)
@@ -124,9 +134,14 @@ def gl_backend() -> str:
         os.environ.setdefault("MUJOCO_GL", name)
         return name
     hints = " or ".join(_INSTALL_HINT.get(n, n) for n in _backend_candidates())
+    how = (
+        f"unset MUJOCO_GL (now {_USER_MUJOCO_GL!r}) to try egl, then osmesa"
+        if _USER_MUJOCO_GL
+        else "set MUJOCO_GL to another backend"
+    )
     raise RuntimeError(
         f"no OpenGL backend for headless rendering works (tried {'; '.join(errors)}); "
-        f"install {hints}, or set MUJOCO_GL"
+        f"install {hints}, or {how}"
     )
 
 
@@ -147,10 +162,11 @@ class RenderCfg:
         lookat_dz_m: added to the tracked pelvis height.
         show_ghost: draw ``ghost_qpos`` when given.
         ghost_rgba: colour and opacity of ghost copies.
-        contact_markers: :func:`render_clip` marks feet touching the ground.
-        contact_height_m: a foot touches the ground below this height.
-        marker_rgba, marker_radius_m: look of markers.
+        contact_markers: colour the main character's foot geoms (``FOOT_BODIES``) that touch
+            the ground, i.e. whose lowest point is below ``contact_height_m``.
+        marker_rgba, marker_radius_m: colour of contact feet and markers; marker size.
         reflection: mirror the character in the floor.
+        shadows, shadow_size: cast shadows from the key light; its shadow-map size (pixels).
     """
 
     width: int = 640
@@ -169,7 +185,9 @@ class RenderCfg:
     contact_height_m: float = 0.02
     marker_rgba: tuple[float, float, float, float] = (1.0, 0.2, 0.2, 1.0)
     marker_radius_m: float = 0.03
-    reflection: bool = True
+    reflection: bool = False
+    shadows: bool = True
+    shadow_size: int = 1024
 
     def __post_init__(self):
         if self.width < 1 or self.height < 1:
@@ -219,8 +237,8 @@ def render_mjcf(mjcf: str, num_ghosts: int, cfg: RenderCfg = RenderCfg()) -> str
                 e.set("rgba", " ".join(f"{x:g}" for x in cfg.ghost_rgba))
         world.append(ghost)
     ET.SubElement(
-        char, "light", name="render_key", mode="trackcom", pos="2.5 -1.5 4.5",
-        dir="-0.5 0.3 -0.9", diffuse="0.55 0.55 0.55", specular="0.2 0.2 0.2", cutoff="45",
+        char, "light", name="render_key", mode="trackcom", pos="2 2.4 5.5",
+        dir="-2 -2.4 -5.5", diffuse="0.55 0.55 0.55", specular="0.2 0.2 0.2", cutoff="70",
         exponent="1", castshadow="true",
     )  # fmt: skip
     visual = root.find("visual")
@@ -234,7 +252,7 @@ def render_mjcf(mjcf: str, num_ghosts: int, cfg: RenderCfg = RenderCfg()) -> str
     quality = visual.find("quality")
     if quality is None:
         quality = ET.SubElement(visual, "quality")
-    quality.set("shadowsize", "2048")
+    quality.set("shadowsize", str(cfg.shadow_size))
     return ET.tostring(root, encoding="unicode")
 
 
@@ -267,18 +285,20 @@ class Renderer:
         *,
         mjcf: str | None = None,
         num_ghosts: int | None = None,
-        humanoid: HumanoidCfg = HumanoidCfg(),
+        humanoid: HumanoidCfg | None = None,
         skeleton: Skeleton | None = None,
     ):
         self.cfg = cfg
         self._gl = None
         self._con = None
         self.num_ghosts = (1 if cfg.show_ghost else 0) if num_ghosts is None else int(num_ghosts)
-        xml = render_mjcf(mjcf or build_mjcf(humanoid, skeleton), self.num_ghosts, cfg)
+        xml = render_mjcf(
+            mjcf or build_mjcf(humanoid or HumanoidCfg(), skeleton), self.num_ghosts, cfg
+        )
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._root_id = int(m.body_rootid[m.light("render_key").bodyid])
+        self._root_id = int(m.body_rootid[m.light("render_key").bodyid[0]])
         root_name = m.body(self._root_id).name
         ghost_roots = [m.body(f"ghost{k}/{root_name}").id for k in range(self.num_ghosts)]
         self._ghost_qposadr = [int(m.jnt_qposadr[m.body_jntadr[b]]) for b in ghost_roots]
@@ -286,13 +306,17 @@ class Renderer:
         self._char_nq = (m.nq - self.nq) // max(self.num_ghosts, 1)
         root_of_geom = m.body_rootid[m.geom_bodyid]
         self._ghost_geoms = [np.flatnonzero(root_of_geom == b) for b in ghost_roots]
-        self._foot_ids = [m.body(n).id for n in FOOT_BODIES if n in _body_names(m)]
+        names = {m.body(b).name for b in range(m.nbody)}
+        feet = [m.body(n).id for n in FOOT_BODIES if n in names]
+        self._foot_geoms = np.flatnonzero(np.isin(m.geom_bodyid, feet))
+        self._foot_rgba = m.geom_rgba[self._foot_geoms].copy()
 
         gl_backend()
         self._gl = _gl_context_cls(cfg.width, cfg.height)
         self._gl.make_current()
         self._scene = mujoco.MjvScene(m, maxgeom=max(1000, 4 * m.ngeom))
         self._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(cfg.reflection)
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(cfg.shadows)
         self._con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._opt = mujoco.MjvOption()
@@ -319,7 +343,9 @@ class Renderer:
         if ghost_qpos is not None and self.cfg.show_ghost:
             g = _as_array(ghost_qpos, "ghost_qpos").reshape(-1, self._char_nq)
             if g.shape[0] > self.num_ghosts:
-                raise ValueError(f"{g.shape[0]} ghost poses given, the renderer has {self.num_ghosts}")
+                raise ValueError(
+                    f"{g.shape[0]} ghost poses given, the renderer has {self.num_ghosts}"
+                )
             for k, gq in enumerate(g):
                 self.data.qpos[self._ghost_qposadr[k] : self._ghost_qposadr[k] + self._char_nq] = gq
             shown = g.shape[0]
@@ -357,13 +383,24 @@ class Renderer:
         mujoco.mj_comPos(m, d)
         mujoco.mj_camlight(m, d)
         self._update_camera()
+        if self.cfg.contact_markers:
+            self._tint_contacts()
         self._gl.make_current()
-        mujoco.mjv_updateScene(m, d, self._opt, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        mujoco.mjv_updateScene(
+            m, d, self._opt, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+        )
         if markers is not None:
             self._add_markers(_as_array(markers, "markers").reshape(-1, 3))
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._rgb, None, self._rect, self._con)
         return np.flipud(self._rgb).copy()
+
+    def _tint_contacts(self) -> None:
+        """Colour the foot geoms whose lowest point is below ``cfg.contact_height_m``."""
+        for k, g in enumerate(self._foot_geoms):
+            low = _geom_lowest_z(self.model, self.data, g)
+            touch = low < self.cfg.contact_height_m
+            self.model.geom_rgba[g] = self.cfg.marker_rgba if touch else self._foot_rgba[k]
 
     def _add_markers(self, points: np.ndarray) -> None:
         scn = self._scene
@@ -373,21 +410,10 @@ class Renderer:
         for p in points:
             if scn.ngeom >= scn.maxgeom:
                 break
-            mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, size, p, mat, rgba)
+            mujoco.mjv_initGeom(
+                scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, size, p, mat, rgba
+            )
             scn.ngeom += 1
-
-    def foot_contact_points(self, qpos, height_m: float | None = None) -> np.ndarray:
-        """Ground points ``(n, 3)`` under the foot bodies whose geoms are below ``height_m``."""
-        h = self.cfg.contact_height_m if height_m is None else height_m
-        self._set_qpos(qpos, None)
-        mujoco.mj_kinematics(self.model, self.data)
-        pts = []
-        for b in self._foot_ids:
-            ids = np.flatnonzero(self.model.geom_bodyid == b)
-            low = min(_geom_lowest_z(self.model, self.data, g) for g in ids) if len(ids) else math.inf
-            if low < h:
-                pts.append((*self.data.xpos[b, :2], 0.0))
-        return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
 
     def close(self) -> None:
         """Free the GL context (safe to call twice)."""
@@ -410,10 +436,6 @@ class Renderer:
             self.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
-
-
-def _body_names(m: mujoco.MjModel) -> set[str]:
-    return {m.body(b).name for b in range(m.nbody)}
 
 
 def _geom_lowest_z(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> float:
@@ -594,8 +616,7 @@ def render_clip(
                 t = times[c0 : c0 + 256].float().to(lib.device)
                 qpos = lib.get_state(torch.full(t.shape, i, device=lib.device), t)["qpos"].cpu()
                 for j, q in enumerate(qpos):
-                    marks = r.foot_contact_points(q) if cfg.contact_markers else None
-                    frame = r.render(q, markers=marks)
+                    frame = r.render(q)
                     if writer is not None:
                         writer.append(frame)
                     if c0 + j == mid:

@@ -165,9 +165,7 @@ def _body_pose(data, path: Path) -> tuple[np.ndarray, str]:
         if root.ndim != 2 or root.shape[1] != 3:
             raise MotionError(path, f"`root_orient` must be (T, 3), got {root.shape}")
         if body.ndim != 2 or body.shape[1] != 63 or body.shape[0] != root.shape[0]:
-            raise MotionError(
-                path, f"`pose_body` must be ({root.shape[0]}, 63), got {body.shape}"
-            )
+            raise MotionError(path, f"`pose_body` must be ({root.shape[0]}, 63), got {body.shape}")
         return np.concatenate((root, body), axis=1).reshape(-1, 22, 3), "smplx"
     if "poses" not in data:
         keys = ", ".join(sorted(data.keys())) or "none"
@@ -223,7 +221,9 @@ def load_amass(path, labels=None, name: str | None = None) -> Motion:
             raise MotionError(path, "no `trans` array (root translation)")
         trans = _array(data, "trans", path)
         if trans.shape != (T, 3):
-            raise MotionError(path, f"`trans` must be ({T}, 3) to match the poses, got {trans.shape}")
+            raise MotionError(
+                path, f"`trans` must be ({T}, 3) to match the poses, got {trans.shape}"
+            )
         fps = _frame_rate(data, path)
         bad = ~(np.isfinite(pose).all(axis=(1, 2)) & np.isfinite(trans).all(axis=1))
         if bad.any():

@@ -155,7 +155,7 @@ def babel_labels_for(
     """
     key = amass_key(amass_path)
     best, best_n = [], 0
-    for feat_p, segs in labels_by_path.items():
+    for feat_p in labels_by_path:
         other = amass_key(feat_p)
         n = 0
         while n < min(len(key), len(other)) and key[-1 - n] == other[-1 - n]:

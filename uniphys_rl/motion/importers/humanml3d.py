@@ -26,7 +26,9 @@ def _time(field: str, what: str, path, lineno: int) -> float:
     try:
         return float(field)
     except ValueError:
-        raise MotionError(path, f"line {lineno}: {what} {field.strip()!r} is not a number") from None
+        raise MotionError(
+            path, f"line {lineno}: {what} {field.strip()!r} is not a number"
+        ) from None
 
 
 def load_humanml3d_text(path, duration_s: float | None = None) -> list[LabelSegment]:
