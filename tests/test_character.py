@@ -108,3 +108,33 @@ def test_skeleton_with_offsets_scales_geoms():
     )
     model = build_model(HumanoidCfg(), big)
     assert model.nq == 76
+
+
+@pytest.mark.parametrize("mode", ["tracking_noise", "random_1rad"])
+def test_pd_control_is_stable_at_120hz(model, mode):
+    """Stiff PD at 120 Hz: tracking a clip with policy-like noise, or random targets in [-1, 1]
+    rad, for 10 s stays finite (the armature grows with kp, see HumanoidCfg)."""
+    import math
+
+    import torch
+
+    from uniphys_rl.motion import MotionLib, demo_motion
+
+    lib = MotionLib.from_motions([demo_motion("demo/jog")])
+    rng = np.random.default_rng(0)
+    data = mujoco.MjData(model)
+    st = lib.get_state(torch.tensor([0]), torch.tensor([0.0]))
+    data.qpos[:] = st["qpos"][0].double().numpy()
+    data.qvel[:] = st["qvel"][0].double().numpy()
+    times = torch.arange(1, 301) / 30.0 % lib.durations[0]
+    ref = lib.get_state(torch.zeros(300, dtype=torch.long), times)["dof_pos"].double().numpy()
+    for c in range(300):
+        if mode == "tracking_noise":
+            data.ctrl[:] = ref[c] + rng.normal(0, 0.055 * math.pi, 69)
+        else:
+            data.ctrl[:] = rng.uniform(-1, 1, 69)
+        for _ in range(4):
+            mujoco.mj_step(model, data)
+        assert np.isfinite(data.qvel).all() and np.abs(data.qvel).max() < 1e3, (
+            f"diverged at step {c}"
+        )

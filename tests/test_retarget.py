@@ -61,8 +61,9 @@ def test_identity_retarget_reproduces_the_motion():
 
 def test_rest_frame_rotations_and_scale_are_undone():
     root, local = _random_motion(seed=1)
-    frame_rot = axis_angle_to_quat(torch.randn(24, 3, generator=torch.Generator().manual_seed(3),
-                                               dtype=torch.float64))  # fmt: skip
+    frame_rot = axis_angle_to_quat(
+        torch.randn(24, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    )
     src = _our_skeleton_as_source(root, local, frame_rot=frame_rot, scale=2.0)
     m = retarget(src, IDENTITY_MAP, name="scaled")
     assert m.meta["retarget_scale"] == pytest.approx(0.5)
@@ -83,3 +84,45 @@ def test_unmapped_bodies_keep_identity_and_bad_maps_fail():
         retarget(src, {"Pelvis": "nope"}, name="bad")
     with pytest.raises(MotionError, match="root"):
         retarget(src, {"L_Hip": "L_Hip"}, name="bad")
+
+
+def test_source_root_above_the_pelvis():
+    """The pelvis may map to a source joint below the source's root."""
+    root, local = _random_motion(seed=4)
+    src = _our_skeleton_as_source(root, local)
+    lift = torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+    src.names = ["base", *src.names]
+    src.parents = [-1] + [p + 1 for p in src.parents]
+    src.offsets = torch.cat((torch.zeros(1, 3, dtype=torch.float64), src.offsets))
+    src.offsets[1] = lift
+    T = root.shape[0]
+    base_rot = torch.zeros(T, 1, 4, dtype=torch.float64)
+    base_rot[..., 0] = 1.0
+    src.global_rot = torch.cat((base_rot, src.global_rot), dim=1)
+    src.root_pos = root - lift
+    m = retarget(src, IDENTITY_MAP, name="rooted")
+    assert _rot_err_deg(m.local_rot.double(), local) < 1e-3
+    assert torch.allclose(m.root_pos.double(), root, atol=1e-5)
+
+
+def test_foot_ik_puts_the_ankle_where_the_source_has_it():
+    """Other thigh/shin proportions: without IK the ankle misses, with IK it lands."""
+    root, local = _random_motion(seed=5)
+    src = _our_skeleton_as_source(root, local)
+    for side in "LR":  # same leg length, other proportions
+        k, a = BODY_NAMES.index(f"{side}_Knee"), BODY_NAMES.index(f"{side}_Ankle")
+        thigh, shin = src.offsets[k].norm(), src.offsets[a].norm()
+        src.offsets[k] *= (thigh + 0.1) / thigh
+        src.offsets[a] *= (shin - 0.1) / shin
+    ankles = [BODY_NAMES.index(n) for n in ("L_Ankle", "R_Ankle")]
+    hips = [BODY_NAMES.index(n) for n in ("L_Hip", "R_Hip")]
+    sp = src.joint_positions()
+    want = sp[:, ankles] - sp[:, hips]
+    for ik, tol in ((False, None), (True, 1e-4)):
+        m = retarget(src, IDENTITY_MAP, name="ik", foot_ik=ik)
+        pos, rot = forward_kinematics(m.root_pos.double(), m.local_rot.double())
+        miss = float((pos[:, ankles] - pos[:, hips] - want).norm(dim=-1).max())
+        assert (miss < tol) if ik else (miss > 0.02), (ik, miss)
+    # the feet keep their world rotation
+    _, src_rot = forward_kinematics(root, local)
+    assert _rot_err_deg(rot[:, ankles], src_rot[:, ankles]) < 1e-3

@@ -46,7 +46,14 @@ class HumanoidCfg:
         physics_hz: simulation rate; ``physics_hz / control_hz`` substeps per control step.
         control_hz: policy / PD-target rate.
         torque_limit: symmetric actuator force range (N·m) of every hinge.
-        armature: rotor inertia added to every hinge (kg·m²); stabilises stiff PD.
+        armature: minimum rotor inertia added to every hinge (kg·m²).
+        armature_per_kp: hinge armature grows with the joint's PD stiffness:
+            ``max(armature, armature_per_kp * kp)``. MuJoCo's position actuators are explicit in
+            kp, so stiff PD on light bodies (the short spine capsules, feet, hands) is unstable at
+            120 Hz: with 2e-4 (natural frequency sqrt(kp / I) <= 71 rad/s, ~11 Hz, as mjlab sizes
+            reflected inertia) PD tracking with policy noise and random targets in [-1, 1] rad stay
+            stable, while 0.02 alone explodes within a few steps. kd / kp = 0.1 is unchanged, so
+            the PD's slow time constant (~0.1 s) is too.
         joint_damping: passive damping of every hinge (N·m·s/rad), on top of the PD kd.
         floor_friction: sliding friction of the ground plane (and of every geom).
         integrator: MuJoCo integrator; stiff PD at 120 Hz wants ``implicitfast``.
@@ -59,6 +66,7 @@ class HumanoidCfg:
     control_hz: float = 30.0
     torque_limit: float = 500.0
     armature: float = 0.02
+    armature_per_kp: float = 2e-4
     joint_damping: float = 0.0
     floor_friction: float = 1.0
     integrator: str = "implicitfast"
@@ -190,8 +198,9 @@ def build_mjcf(cfg: HumanoidCfg = HumanoidCfg(), skeleton: Skeleton | None = Non
         if b.parent is None:
             ET.SubElement(e, "freejoint", name="root")
         else:
+            arm = max(cfg.armature, cfg.armature_per_kp * b.kp)
             for ax, axis in zip("xyz", ("1 0 0", "0 1 0", "0 0 1"), strict=True):
-                ET.SubElement(e, "joint", name=f"{b.name}_{ax}", axis=axis)
+                ET.SubElement(e, "joint", name=f"{b.name}_{ax}", axis=axis, armature=f"{arm:.6g}")
         g = b.geom
         attrs = {"name": f"{b.name}_geom", "type": g.kind, "density": f"{g.density:g}"}
         if g.kind == "capsule":

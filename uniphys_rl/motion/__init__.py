@@ -1,7 +1,7 @@
 """Motions: the clip format, processing, the motion library, importers and the demo generator."""
 
 from .clip import LabelSegment, Motion, MotionError
-from .demo import DEMO_CLIPS, demo_motions
+from .demo import DEMO_CLIPS, DEMO_PARAMS, GaitParams, demo_motion, demo_motions
 from .library import MotionLib
 from .processing import FRAME_KEYS, ground_correct, motion_frames, prepare, resample, rotate_heading
 from .quality import foot_metrics

@@ -11,10 +11,12 @@ How a clip is made (everything vectorised over time, float64):
 2. During stance the foot stays on its footstep: flat, or rolled about the heel edge after heel
    strike and about the toe joint before toe-off (the toe box stays flat on the floor), so the
    contact point never slides. During swing the ankle follows a Hermite curve from lift-off to
-   the next touchdown (matching the lift-off velocity) plus a clearance bump.
-3. The pelvis follows the path with lateral sway, a vertical bob, rotation, obliquity and tilt.
-   Its height is a smooth minimum of a preferred height and, for each foot, the highest at
-   which the foot is reachable with at least ``knee_min_rad`` of knee flexion.
+   the next touchdown (matching the velocities of the rolls at both ends, plus a downward
+   touchdown speed) and a clearance bump that peaks early in the swing.
+3. The pelvis follows the path with lateral sway, rotation, obliquity and tilt. Its height is
+   a smoothed minimum of a preferred height (with its own bob) and, for each foot, the highest
+   at which the foot is reachable with at least ``knee_min_rad`` of knee flexion: it dips in
+   double support and never over-stretches a leg.
 4. Analytic leg IK (knee hinge from the hip-ankle distance, hip rotation with the knee axis
    along the foot's lateral axis, ankle from the foot orientation) gives the leg rotations;
    spine, head and arms follow phase-based curves (counter-rotation, arm swing).
@@ -35,6 +37,7 @@ import random
 from dataclasses import dataclass, fields, replace
 
 import torch
+import torch.nn.functional as F
 
 from ..character.skeleton import default_skeleton
 from ..rotations import (
@@ -52,7 +55,8 @@ from .clip import LabelSegment, Motion
 __all__ = ["DEMO_CLIPS", "GaitParams", "DEMO_PARAMS", "demo_motion", "demo_motions"]
 
 _F64 = torch.float64
-_SOFTMIN_M = 0.008  # smoothing length of the pelvis height (m)
+_SOFTMIN_M = 0.004  # soft-minimum length of the pelvis height (m)
+_SIDES = (("L", 1.0), ("R", -1.0))  # side name and sign of its lateral direction
 
 
 @dataclass(frozen=True)
@@ -68,11 +72,13 @@ class GaitParams:
         step_width_m: lateral distance of each ankle from the pelvis path.
         foot_x_m: forward offset of the ankle from the pelvis at mid-stance.
         swing_height_m: extra ankle lift in swing; swing_skew moves its peak earlier (< 1).
+        touchdown_mps: downward speed of the ankle just before touchdown.
         land_pitch_rad: foot pitch at touchdown (< 0: toe up, rolls over the heel; > 0: toe first).
         off_pitch_rad: foot pitch at lift-off (> 0: heel up, rolls over the toe; < 0: over the heel).
         heel_frac, toe_frac: fractions of stance spent rolling after touchdown / before lift-off.
         knee_min_rad: least knee flexion of any leg: the pelvis is never higher than that allows.
         stance_knee_rad: knee flexion of a vertical leg at the preferred pelvis height.
+        height_smooth_s: half-window of the smoothing of the pelvis height.
         bob_m: oscillation of the preferred height (twice a cycle); > 0 highest at mid-stance
             (walking), < 0 lowest at mid-stance (running). Walking bob comes mostly from the
             legs' reach in double support.
@@ -81,7 +87,8 @@ class GaitParams:
         pelvis_tilt_rad, trunk_lean_rad: forward tilt of the pelvis and lean of the spine.
         arm_swing_rad: shoulder swing amplitude; arm_down_rad: shoulder adduction from the T-pose.
         elbow_rad, elbow_swing_rad: mean elbow flexion and its swing.
-        breath_rad: chest pitch of breathing; breath_period_s its period.
+        breath_rad: chest pitch of breathing (standing only: it would break the gait's period);
+            breath_period_s its period.
         jitter: relative per-seed variation of cadence, speed, width and upper-body amplitudes.
     """
 
@@ -94,23 +101,25 @@ class GaitParams:
     foot_x_m: float = -0.1
     swing_height_m: float = 0.06
     swing_skew: float = 0.6
+    touchdown_mps: float = 0.15
     land_pitch_rad: float = -0.2
-    off_pitch_rad: float = 0.8
+    off_pitch_rad: float = 1.1
     heel_frac: float = 0.1
     toe_frac: float = 0.45
     knee_min_rad: float = 0.06
     stance_knee_rad: float = 0.2
+    height_smooth_s: float = 0.06
     bob_m: float = 0.015
     sway_m: float = 0.02
     pelvis_yaw_rad: float = 0.08
     pelvis_roll_rad: float = 0.04
     pelvis_tilt_rad: float = 0.05
     trunk_lean_rad: float = 0.03
-    arm_swing_rad: float = 0.3
-    arm_down_rad: float = 1.3
+    arm_swing_rad: float = 0.26
+    arm_down_rad: float = 1.46
     elbow_rad: float = 0.3
-    elbow_swing_rad: float = 0.12
-    breath_rad: float = 0.012
+    elbow_swing_rad: float = 0.1
+    breath_rad: float = 0.0
     breath_period_s: float = 4.0
     jitter: float = 0.03
 
@@ -120,7 +129,7 @@ _SIDE = dict(
     period_s=0.9, duty=0.65, step_width_m=0.16, foot_x_m=-0.03, swing_height_m=0.05,
     land_pitch_rad=0.0, off_pitch_rad=0.1, knee_min_rad=0.1, bob_m=0.01, sway_m=0.0,
     pelvis_yaw_rad=0.0, pelvis_roll_rad=0.02, trunk_lean_rad=0.02, arm_swing_rad=0.06,
-    arm_down_rad=1.2, elbow_rad=0.25, elbow_swing_rad=0.04,
+    arm_down_rad=1.35, elbow_rad=0.25, elbow_swing_rad=0.04,
 )  # fmt: skip
 _TURN = dict(
     period_s=0.9, duty=0.68, velocity_mps=(0.0, 0.0), step_width_m=0.09, foot_x_m=-0.035,
@@ -133,21 +142,22 @@ _WALK_TURN = dict(period_s=1.1, velocity_mps=(1.15, 0.0), step_width_m=0.09)
 DEMO_PARAMS: dict[str, GaitParams] = {
     "demo/walk": _WALK,
     "demo/slow_walk": replace(
-        _WALK, label="walk forward slowly", period_s=1.3, velocity_mps=(0.75, 0.0), duty=0.66,
-        swing_height_m=0.05, land_pitch_rad=-0.12, off_pitch_rad=0.35, bob_m=0.01,
+        _WALK, label="walk forward slowly", period_s=1.25, velocity_mps=(0.75, 0.0), duty=0.65,
+        foot_x_m=-0.07, swing_height_m=0.05, land_pitch_rad=-0.15, off_pitch_rad=0.8,
         pelvis_yaw_rad=0.05, arm_swing_rad=0.16, elbow_swing_rad=0.06,
     ),
     "demo/jog": replace(
-        _WALK, label="jog forward", period_s=0.72, duty=0.4, velocity_mps=(2.5, 0.0),
-        step_width_m=0.07, foot_x_m=-0.02, swing_height_m=0.16, land_pitch_rad=-0.08,
-        off_pitch_rad=0.6, heel_frac=0.15, toe_frac=0.5, knee_min_rad=0.3, bob_m=-0.025,
-        sway_m=0.008, pelvis_yaw_rad=0.1, pelvis_roll_rad=0.05, pelvis_tilt_rad=0.1,
-        trunk_lean_rad=0.12, arm_swing_rad=0.5, elbow_rad=1.45, elbow_swing_rad=0.2,
+        _WALK, label="jog forward", period_s=0.7, duty=0.36, velocity_mps=(2.5, 0.0),
+        step_width_m=0.07, foot_x_m=-0.12, swing_height_m=0.16, land_pitch_rad=-0.08,
+        off_pitch_rad=1.0, heel_frac=0.15, toe_frac=0.5, knee_min_rad=0.25, stance_knee_rad=0.6,
+        touchdown_mps=0.5, height_smooth_s=0.03, bob_m=-0.03, sway_m=0.008, pelvis_yaw_rad=0.1,
+        pelvis_roll_rad=0.05, pelvis_tilt_rad=0.1, trunk_lean_rad=0.12, arm_swing_rad=0.5,
+        elbow_rad=1.45, elbow_swing_rad=0.2,
     ),
     "demo/walk_backward": replace(
-        _WALK, label="walk backward", period_s=1.15, duty=0.64, velocity_mps=(-0.8, 0.0),
-        step_width_m=0.09, foot_x_m=-0.03, swing_height_m=0.05, land_pitch_rad=0.2,
-        off_pitch_rad=-0.12, toe_frac=0.2, heel_frac=0.3, knee_min_rad=0.08, bob_m=0.01,
+        _WALK, label="walk backward", period_s=1.1, duty=0.62, velocity_mps=(-0.8, 0.0),
+        step_width_m=0.09, foot_x_m=0.0, swing_height_m=0.07, swing_skew=0.9, land_pitch_rad=0.3,
+        off_pitch_rad=-0.12, heel_frac=0.15, toe_frac=0.15, bob_m=0.01, height_smooth_s=0.1,
         pelvis_yaw_rad=0.05, pelvis_tilt_rad=0.03, trunk_lean_rad=0.0, arm_swing_rad=0.15,
         elbow_swing_rad=0.05,
     ),
@@ -166,11 +176,11 @@ DEMO_PARAMS: dict[str, GaitParams] = {
         _WALK, label="walk forward while turning right", yaw_rate_dps=-35.0, **_WALK_TURN
     ),
     "demo/idle": replace(
-        _WALK, label="stand still", period_s=0.0, duty=1.0, velocity_mps=(0.0, 0.0),
-        step_width_m=0.1, foot_x_m=-0.03, knee_min_rad=0.06, bob_m=0.002, sway_m=0.012,
-        pelvis_yaw_rad=0.02, pelvis_roll_rad=0.01, pelvis_tilt_rad=0.04, trunk_lean_rad=0.02,
-        arm_swing_rad=0.03, arm_down_rad=1.25, elbow_rad=0.2, elbow_swing_rad=0.03,
-        breath_rad=0.02,
+        _WALK, label="stand idle", period_s=0.0, duty=1.0, velocity_mps=(0.0, 0.0),
+        step_width_m=0.1, foot_x_m=-0.03, knee_min_rad=0.04, stance_knee_rad=0.0, bob_m=0.002,
+        sway_m=0.012, pelvis_yaw_rad=0.02, pelvis_roll_rad=0.01, pelvis_tilt_rad=0.04,
+        trunk_lean_rad=0.02, arm_swing_rad=0.03, arm_down_rad=1.45, elbow_rad=0.2,
+        elbow_swing_rad=0.03, breath_rad=0.02,
     ),
 }  # fmt: skip
 
@@ -187,7 +197,9 @@ def _jittered(p: GaitParams, name: str, seed: int) -> GaitParams:
     out = {}
     for key in _JITTERED:
         val = getattr(p, key)
-        out[key] = tuple(v * scale[key] for v in val) if isinstance(val, tuple) else val * scale[key]
+        out[key] = (
+            tuple(v * scale[key] for v in val) if isinstance(val, tuple) else val * scale[key]
+        )
     # a faster walk takes both longer and quicker steps
     out["period_s"] = p.period_s / math.sqrt(speed)
     out["yaw_rate_dps"] = p.yaw_rate_dps * scale["yaw_rate_dps"]
@@ -318,11 +330,11 @@ def _stance_pose(k, s, p, path, leg, side, offset):
 def _foot_track(t: torch.Tensor, p: GaitParams, path: _Path, leg: dict, side: float, phase0):
     """Ankle world position ``(T, 3)``, foot rotation ``(T, 4)``, foot yaw ``(T,)``, toe pitch
     ``(T,)`` (relative to the ankle) and stance mask ``(T,)`` of one foot."""
-    if p.period_s <= 0:  # standing: both feet on their first footstep all clip long
+    if p.period_s <= 0:  # standing: both feet flat on their first footstep all clip long
         k = torch.zeros_like(t)
-        pos, yaw, beta, _, _ = _stance_pose(k, k + 0.5, p, path, leg, side, 0.0)
-        stance = torch.ones_like(t, dtype=torch.bool)
-        return pos, quat_mul(quat_from_yaw(yaw), _euler(0.0, beta, 0.0)), yaw, torch.zeros_like(t), stance
+        pos, yaw, _, _, _ = _stance_pose(k, k + 0.5, p, path, leg, side, 0.0)
+        rot = quat_from_yaw(yaw)
+        return pos, rot, yaw, torch.zeros_like(t), torch.ones_like(t, dtype=torch.bool)
     offset = phase0 + (0.0 if side > 0 else 0.5)  # the right foot half a cycle later
     phi = t / p.period_s + offset
     k = torch.floor(phi)
@@ -339,6 +351,7 @@ def _foot_track(t: torch.Tensor, p: GaitParams, path: _Path, leg: dict, side: fl
     pos0, yaw0, beta0, vel0, dbeta0 = _stance_pose(k, one, p, path, leg, side, offset)
     pos1, yaw1, beta1, vel1, dbeta1 = _stance_pose(k + 1, 0 * one, p, path, leg, side, offset)
     vel0, dbeta0, vel1, dbeta1 = vel0 / d_st, dbeta0 / d_st, vel1 / d_st, dbeta1 / d_st
+    vel1[:, 2] -= p.touchdown_mps  # the foot comes down onto the floor
     pos_sw = _hermite(pos0, vel0, pos1, vel1, u[:, None], d_sw)
     # clearance peaks early in swing (heel up behind), the leg then reaches forward low
     pos_sw[:, 2] += p.swing_height_m * torch.sin(math.pi * u**p.swing_skew) ** 2
@@ -350,7 +363,7 @@ def _foot_track(t: torch.Tensor, p: GaitParams, path: _Path, leg: dict, side: fl
     beta = torch.where(stance, beta_st, beta_sw)
     # the toe box stays flat while the foot rolls over it, then eases back to neutral in swing
     toe_st = -beta_st.clamp_min(0.0)
-    hold = 1.0 - _smoothstep(u / 0.45) + _smoothstep((u - 0.6) / 0.4)
+    hold = 1.0 - _smoothstep(u / 0.6) + _smoothstep((u - 0.6) / 0.4)
     toe_sw = -beta_sw.clamp_min(0.0) * hold.clamp(0.0, 1.0)
     toe = torch.where(stance, toe_st, toe_sw)
     return pos, quat_mul(quat_from_yaw(yaw), _euler(0.0, beta, 0.0)), yaw, toe, stance
@@ -397,107 +410,124 @@ def _leg_ik(root_pos, root_rot, leg, ankle_pos, ankle_rot, foot_yaw):
 
 
 # ------------------------------------------------------------------------------- the clip
+def _smooth_below(z: torch.Tensor, half_width: int) -> torch.Tensor:
+    """A smooth curve never above ``z (T,)``: a moving minimum, then a Hann-window average of
+    the same half-width (the first and last ``2 * half_width`` samples see the clip's ends)."""
+    if half_width < 1:
+        return z
+    k = 2 * half_width + 1
+    low = -F.max_pool1d(-z[None, None], k, stride=1, padding=half_width)[0, 0]
+    w = torch.hann_window(k + 2, periodic=False, dtype=z.dtype)[1:-1]
+    pad = F.pad(low[None, None], (half_width, half_width), mode="replicate")
+    return F.conv1d(pad, (w / w.sum())[None, None])[0, 0]
+
+
+def _pelvis_height(t, p, body, feet, root_xy, root_rot, bob) -> torch.Tensor:
+    """Pelvis height ``(T,)``: below the preferred height and below the highest height at
+    which each foot is reached with ``knee_min_rad`` of knee flexion, smooth."""
+    heights = []
+    for side in "LR":
+        leg = body.legs[side]
+        reach = _leg_reach(p.knee_min_rad, leg["thigh"], leg["shin"])
+        hip_w = quat_apply(root_rot, leg["hip"].expand(len(t), 3))
+        hip_w[:, :2] += root_xy
+        e = feet[side][0] - hip_w
+        horiz = (e[:, 0] ** 2 + e[:, 1] ** 2).clamp_max(reach**2)
+        heights.append(e[:, 2] + torch.sqrt(reach**2 - horiz))
+    leg = body.legs["L"]
+    stand = leg["sole"] - float(leg["hip"][2])
+    stand += _leg_reach(p.stance_knee_rad, leg["thigh"], leg["shin"])
+    heights.append(stand + p.bob_m * bob)
+    soft_min = -_SOFTMIN_M * torch.logsumexp(-torch.stack(heights) / _SOFTMIN_M, dim=0)
+    fps = 1.0 / float(t[1] - t[0])
+    return _smooth_below(soft_min, int(round(p.height_smooth_s * fps)))
+
+
 def _generate(name: str, p: GaitParams, seconds: float, fps: float, seed: int) -> Motion:
     body = _Body()
     n = int(round(seconds * fps)) + 1
-    t = torch.arange(n, dtype=_F64) / fps
+    pad = 2 * int(round(p.height_smooth_s * fps)) + 1  # extra frames for the smoothing
+    t = torch.arange(-pad, n + pad, dtype=_F64) / fps
     if p.period_s > 0:  # a whole number of frames per cycle: exactly periodic joint angles
         p = replace(p, period_s=max(round(p.period_s * fps), 8) / fps)
     phase0 = random.Random(f"{name}:{seed}:phase").random()
     path = _Path(p)
     psi = path.yaw(t)
+    feet = {side: _foot_track(t, p, path, body.legs[side], sgn, phase0) for side, sgn in _SIDES}
 
-    feet = {}
-    for side, sgn in (("L", 1.0), ("R", -1.0)):
-        feet[side] = _foot_track(t, p, path, body.legs[side], sgn, phase0)
-
-    # gait signals: phi_l is the left foot's phase; s_* = +1 when that foot is ahead
+    # gait signals: s_l = +1 when the left foot is ahead; sway toward the stance foot
     if p.period_s > 0:
-        phi_l = t / p.period_s + phase0
-        ang = 2 * math.pi * (phi_l - 0.5 * p.duty)
-        speed = float(torch.tensor(p.velocity_mps).norm())
+        ang = 2 * math.pi * (t / p.period_s + phase0 - 0.5 * p.duty)
+        speed = math.hypot(*p.velocity_mps)
         ahead = p.velocity_mps[0] / speed if speed > 1e-6 else 0.0
-        s_l = -torch.sin(ang)
-        sway, bob = torch.cos(ang), torch.cos(2 * ang)
-    else:
-        ang = 2 * math.pi * t / 6.3 + 2 * math.pi * phase0
+        s_l, sway, bob = -torch.sin(ang), torch.cos(ang), torch.cos(2 * ang)
+    else:  # standing: slow weight shifts
         ahead, s_l = 1.0, 0.35 * torch.sin(2 * math.pi * t / 7.7)
-        sway = torch.sin(ang)
+        sway = torch.sin(2 * math.pi * (t / 6.3 + phase0))
         bob = torch.cos(2 * math.pi * t / p.breath_period_s)
     s_r = -s_l
     breath = torch.sin(2 * math.pi * t / p.breath_period_s)
 
-    # pelvis: path + sway in the heading frame, rotation, then the height that keeps legs bent
+    # pelvis: the path, sway in the heading frame, rotation, then the height
     lateral = torch.stack((torch.zeros_like(t), p.sway_m * sway), -1)
     root_xy = path.xy(t) + _rot2d(psi, lateral)
     pelvis_yaw = psi + p.pelvis_yaw_rad * ahead * s_r
     roll = p.pelvis_roll_rad * sway
     root_rot = quat_mul(quat_from_yaw(pelvis_yaw), _euler(roll, p.pelvis_tilt_rad, 0.0))
-    zero = torch.zeros_like(t)
-    heights = []
-    for side in "LR":  # the highest pelvis at which this foot is reached with knee_min_rad
-        leg = body.legs[side]
-        reach = _leg_reach(p.knee_min_rad, leg["thigh"], leg["shin"])
-        hip_w = torch.cat((root_xy, zero[:, None]), -1) + quat_apply(
-            root_rot, leg["hip"].expand(n, 3)
-        )
-        e = feet[side][0] - hip_w
-        horiz = (e[:, 0] ** 2 + e[:, 1] ** 2).clamp_max(reach**2)
-        heights.append(e[:, 2] + torch.sqrt(reach**2 - horiz))
-    leg = body.legs["L"]
-    stand = leg["sole"] - float(leg["hip"][2]) + _leg_reach(p.stance_knee_rad, leg["thigh"], leg["shin"])
-    heights.append(stand + p.bob_m * bob)  # the preferred height
-    # a smooth minimum (never above the true one): legs stay bent, no kinks at the transitions
-    root_z = -_SOFTMIN_M * torch.logsumexp(-torch.stack(heights) / _SOFTMIN_M, dim=0)
+    root_z = _pelvis_height(t, p, body, feet, root_xy, root_rot, bob)
     root_pos = torch.cat((root_xy, root_z[:, None]), -1)
 
-    local = torch.zeros(n, len(body.names), 4, dtype=_F64)
+    local = torch.zeros(len(t), len(body.names), 4, dtype=_F64)
     local[..., 0] = 1.0
     local[:, 0] = root_rot
     idx = {nm: i for i, nm in enumerate(body.names)}
     knees = []
-    for side in "LR":
+    for side, _ in _SIDES:
         pos, rot, yaw, toe, _ = feet[side]
         hip, knee, ankle, theta = _leg_ik(root_pos, root_rot, body.legs[side], pos, rot, yaw)
         local[:, idx[f"{side}_Hip"]] = hip
         local[:, idx[f"{side}_Knee"]] = knee
         local[:, idx[f"{side}_Ankle"]] = ankle
         local[:, idx[f"{side}_Toe"]] = _euler(0.0, toe, 0.0)
-        knees.append(theta)
+        knees.append(theta[pad : pad + n])
 
-    # spine counter-rotates the pelvis; head keeps a level, forward gaze
+    # spine counter-rotates the pelvis; the head keeps a level, forward gaze
     twist = pelvis_yaw - psi
-    spine_yaw = -0.5 * twist
-    lean = p.trunk_lean_rad / 3.0
     for nm in ("Torso", "Spine", "Chest"):
-        pitch = lean + (p.breath_rad * breath if nm == "Chest" else 0.0)
-        local[:, idx[nm]] = _euler(-roll / 3.0, pitch, spine_yaw)
+        pitch = p.trunk_lean_rad / 3.0 + (p.breath_rad * breath if nm == "Chest" else 0.0)
+        local[:, idx[nm]] = _euler(-roll / 3.0, pitch, -0.5 * twist)
     head_pitch = -(p.pelvis_tilt_rad + p.trunk_lean_rad) / 2.0 - 0.5 * p.breath_rad * breath
-    head_yaw = 0.25 * twist + (0.04 * torch.sin(2 * math.pi * t / 9.1) if p.period_s <= 0 else 0)
+    head_yaw = 0.25 * twist
+    if p.period_s <= 0:
+        head_yaw = head_yaw + 0.04 * torch.sin(2 * math.pi * (t / 9.1 + phase0))
     for nm in ("Neck", "Head"):
         local[:, idx[nm]] = _euler(0.0, head_pitch, head_yaw)
 
     # arms: lowered from the T-pose, swinging against the leg of their own side
-    swing = {"L": p.arm_swing_rad * ahead * s_r, "R": p.arm_swing_rad * ahead * s_l}
-    for side, sgn in (("L", 1.0), ("R", -1.0)):
-        fwd = swing[side]
+    for (side, sgn), fwd in zip(_SIDES, (s_r, s_l), strict=True):
+        fwd = p.arm_swing_rad * ahead * fwd
         elbow = p.elbow_rad + p.elbow_swing_rad * fwd / max(p.arm_swing_rad, 1e-6)
         local[:, idx[f"{side}_Shoulder"]] = _euler(-sgn * p.arm_down_rad, 0.0, -sgn * fwd)
         local[:, idx[f"{side}_Elbow"]] = _euler(0.0, 0.0, -sgn * elbow)
         local[:, idx[f"{side}_Wrist"]] = _euler(0.0, 0.0, -sgn * 0.1)
 
+    knees = torch.stack(knees)
     meta = {
         "generator": "uniphys_rl.motion.demo",
         "synthetic": True,
         "seed": int(seed),
         "period_s": float(p.period_s),
         "cycle_frames": int(round(p.period_s * fps)),
-        "knee_range_rad": [float(torch.stack(knees).min()), float(torch.stack(knees).max())],
+        # the left foot's gait phase at frame i is i / cycle_frames + phase_left (mod 1); it is
+        # on the floor while the phase is below duty; the right foot is half a cycle later
+        "phase_left": float(phase0),
+        "duty": float(p.duty),
+        "knee_range_rad": [float(knees.min()), float(knees.max())],
     }
     return Motion(
         name=name,
-        root_pos=root_pos.float(),
-        local_rot=quat_normalize(local).float(),
+        root_pos=root_pos[pad : pad + n].float(),
+        local_rot=quat_normalize(local[pad : pad + n]).float(),
         fps=float(fps),
         source=f"procedural:{name}",
         labels=[LabelSegment(0.0, (n - 1) / fps, p.label)],

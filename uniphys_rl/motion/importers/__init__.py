@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from ..clip import LabelSegment, Motion, MotionError
+from .babel import amass_key
 
 __all__ = ["MOTION_EXTENSIONS", "load_motion", "find_motion_files", "load_labels", "LabelIndex"]
 
@@ -79,40 +80,56 @@ def find_motion_files(sources: Iterable[str | Path]) -> tuple[list[Path], list[t
 
 
 class LabelIndex:
-    """Text labels from label files, looked up by motion file path or clip name."""
+    """Text labels from label files, looked up by motion file path.
+
+    Keys are matched on their last path components (case-insensitive, without extension and
+    without AMASS's ``_poses`` / ``_stageii``), longest match first: BABEL's
+    ``CMU/CMU/07/07_05_poses.npz`` labels a local ``.../CMU/07/07_05_stageii.npz``, a HumanML3D
+    caption file ``000123.txt`` labels any ``000123.*``. The CMU index labels ``.bvh`` clips by id.
+    """
 
     def __init__(self) -> None:
-        self.by_key: dict[str, list[LabelSegment]] = {}
+        self._segments: dict[tuple[str, ...], list[LabelSegment]] = {}
+        self._by_suffix: dict[tuple[str, ...], set[tuple[str, ...]]] = {}
         self.cmu: dict[str, str] = {}
 
+    def __len__(self) -> int:
+        return len(self._segments) + len(self.cmu)
+
     def add(self, key: str, segments: list[LabelSegment]) -> None:
-        self.by_key.setdefault(_norm(key), []).extend(segments)
+        k = amass_key(_strip_ext(key))
+        self._segments.setdefault(k, []).extend(segments)
+        for i in range(len(k)):
+            self._by_suffix.setdefault(k[i:], set()).add(k)
 
     def lookup(self, path: Path, duration_s: float) -> list[LabelSegment]:
-        """Segments for a motion file: exact path suffix match, then stem; CMU ids last."""
-        parts = [x.lower() for x in path.with_suffix("").parts]
-        for i in range(len(parts)):
-            key = "/".join(parts[i:])
-            if key in self.by_key:
-                return self._fill(self.by_key[key], duration_s)
+        """Segments for a motion file (``[]`` if none); a segment ending at -1 lasts to the end.
+
+        Raises:
+            MotionError: several label entries match the file equally well.
+        """
+        k = amass_key(Path(path).with_suffix(""))
+        for i in range(len(k)):
+            found = self._by_suffix.get(k[i:])
+            if found:
+                if len(found) > 1:
+                    names = ", ".join("/".join(c) for c in sorted(found)[:4])
+                    raise MotionError(path, f"ambiguous labels: matches {names}")
+                segs = self._segments[next(iter(found))]
+                return [
+                    LabelSegment(
+                        s.start_s, duration_s if s.end_s < 0 else min(s.end_s, duration_s), s.text
+                    )
+                    for s in segs
+                ]
         if path.stem in self.cmu:
             return [LabelSegment(0.0, duration_s, self.cmu[path.stem])]
         return []
 
-    @staticmethod
-    def _fill(segs: list[LabelSegment], duration_s: float) -> list[LabelSegment]:
-        # a segment with end < 0 means "to the end of the clip"
-        return [
-            LabelSegment(s.start_s, duration_s if s.end_s < 0 else s.end_s, s.text) for s in segs
-        ]
 
-
-def _norm(key: str) -> str:
-    k = key.replace("\\", "/").lower()
-    for ext in (".npz", ".bvh", ".npy", ".txt", ".json"):
-        if k.endswith(ext):
-            k = k[: -len(ext)]
-    return k.strip("/")
+def _strip_ext(key: str) -> str:
+    p = Path(str(key).replace("\\", "/"))
+    return str(p.with_suffix("")) if p.suffix.lower() in (*MOTION_EXTENSIONS, ".json") else str(p)
 
 
 def load_labels(paths: Iterable[str | Path], index: LabelIndex | None = None) -> LabelIndex:

@@ -23,7 +23,13 @@ Reference frame. In the CMU conversions frame 0 is a reference pose, not motion:
 channel is a whole number of degrees, nearly all of them 0 (plus a few fixed values such as
 +-21 on the thighs), and the root stays at frame 1's position. Frame 0 is dropped only when all
 of that holds and frame 1 is not of the same kind (real captured angles are never all whole
-numbers), so a real frame 0 of other BVH files is kept.
+numbers), so a real frame 0 of other BVH files is kept. The reference pose (a T-pose) is then
+the rest pose that the retargeter calibrates against; without one, the offsets' pose is used
+with its legs turned vertical (CMU's spreads them by 20 degrees).
+
+Floor. Some CMU sessions (subjects 02, 07, 08) have a floor tilted by about 1 degree: feet rise
+by 2 cm per metre walked. :func:`.retarget.level_floor` removes it from the foot contacts,
+and :func:`.retarget.settle_feet` puts the retargeted feet on one floor during contacts.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from ...rotations import (
 )
 from ..clip import LabelSegment, Motion, MotionError
 from .amass import clamp_labels
-from .retarget import SourceMotion, bone_direction_error_deg, retarget
+from .retarget import SourceMotion, bone_direction_error_deg, level_floor, retarget, settle_feet
 
 __all__ = [
     "BvhJoint",
@@ -54,6 +60,7 @@ __all__ = [
     "bvh_source_motion",
     "detect_unit",
     "cmu_joint_map",
+    "resolve_names",
     "load_bvh",
     "ALIASES",
     "UNITS",
@@ -147,7 +154,7 @@ def _parse_hierarchy(lines: list[str], path) -> tuple[list[BvhJoint], int]:
         i += 1
         if not line:
             continue
-        key, _, rest = line.partition(" ")
+        key, rest = (line.split(None, 1) + [""])[:2]
         kl = key.lower()
         if kl == "motion":
             if stack or pending is not None:
@@ -155,7 +162,9 @@ def _parse_hierarchy(lines: list[str], path) -> tuple[list[BvhJoint], int]:
             return joints, i - 1
         if kl in ("root", "joint") or (kl == "end" and rest.strip().lower().startswith("site")):
             if kl == "root" and joints and not stack:
-                raise MotionError(path, f"more than one ROOT (line {i}): only one skeleton per file")
+                raise MotionError(
+                    path, f"more than one ROOT (line {i}): only one skeleton per file"
+                )
             if kl != "root" and not stack:
                 raise MotionError(path, f"{key} outside a ROOT (line {i})")
             end = kl == "end"
@@ -186,7 +195,9 @@ def _parse_hierarchy(lines: list[str], path) -> tuple[list[BvhJoint], int]:
             try:
                 off = tuple(float(v) for v in vals)
             except ValueError:
-                raise MotionError(path, f"non-numeric OFFSET (line {i}): {rest.strip()!r}") from None
+                raise MotionError(
+                    path, f"non-numeric OFFSET (line {i}): {rest.strip()!r}"
+                ) from None
             if len(off) != 3 or not all(math.isfinite(v) for v in off):
                 raise MotionError(path, f"OFFSET needs 3 finite numbers (line {i})")
             joints[stack[-1]].offset = off  # type: ignore[assignment]
@@ -235,7 +246,7 @@ def parse_bvh(path: str | Path) -> BvhData:
         nonlocal i
         while i < len(lines) and not lines[i].strip():
             i += 1
-        if i >= len(lines) or not lines[i].strip().lower().startswith(key):
+        if i >= len(lines) or not " ".join(lines[i].split()).lower().startswith(key):
             raise MotionError(path, f"MOTION has no '{key.title()}:' line")
         value = lines[i].split(":", 1)[1].strip() if ":" in lines[i] else ""
         i += 1
@@ -257,8 +268,9 @@ def parse_bvh(path: str | Path) -> BvhData:
         raise MotionError(path, f"{len(rows)} frame lines but 'Frames: {n_frames}'")
     for t, r in enumerate(rows):
         if len(r) != C:
-            raise MotionError(path, f"frame {t} has {len(r)} values, the hierarchy declares {C} "
-                                    "channels")  # fmt: skip
+            raise MotionError(
+                path, f"frame {t} has {len(r)} values, the hierarchy declares {C} channels"
+            )
     try:
         frames = np.array(rows, dtype=np.float64).reshape(n_frames, C)
     except ValueError:
@@ -266,8 +278,11 @@ def parse_bvh(path: str | Path) -> BvhData:
         raise MotionError(path, f"non-numeric value in frame {t}") from None
     bad = ~np.isfinite(frames).all(axis=1)
     if bad.any():
-        raise MotionError(path, f"NaN or infinite values in {int(bad.sum())} of {n_frames} frames "
-                                f"(first at frame {int(np.flatnonzero(bad)[0])})")  # fmt: skip
+        raise MotionError(
+            path,
+            f"NaN or infinite values in {int(bad.sum())} of {n_frames} frames "
+            f"(first at frame {int(np.flatnonzero(bad)[0])})",
+        )
     return BvhData(joints, frame_time, frames)
 
 
@@ -300,8 +315,11 @@ def cmu_joint_map(data: BvhData, path=None) -> dict[str, str]:
     names = resolve_names(data)
     missing = [c for c in _REQUIRED.values() if c not in names]
     if missing:
-        raise MotionError(path, f"unknown skeleton: no joint for {', '.join(missing)} "
-                                "(expected the CMU BVH skeleton or its known aliases)")  # fmt: skip
+        raise MotionError(
+            path,
+            f"unknown skeleton: no joint for {', '.join(missing)} "
+            "(expected the CMU BVH skeleton or its known aliases)",
+        )
     jm = {ours: names[c] for ours, c in _REQUIRED.items()}
     jm.update({ours: names[c] for ours, c in _OPTIONAL.items() if c in names})
     if "Neck" not in jm and _NECK_FALLBACK in names:
@@ -345,7 +363,11 @@ def _is_reference_frame(data: BvhData) -> bool:
     r0, r1 = f0[rot_cols], f1[rot_cols]
     whole = np.abs(r0 - np.round(r0)) < 1e-6
     whole1 = np.abs(r1 - np.round(r1)) < 1e-6
-    root = [j.first_channel + c for c, ch in enumerate(data.joints[0].channels) if ch.endswith("position")]
+    root = [
+        j.first_channel + c
+        for c, ch in enumerate(data.joints[0].channels)
+        if ch.endswith("position")
+    ]
     span = max(np.abs(data.frames[:, pos_cols]).max(), 1e-9) if pos_cols else 1.0
     same_root = np.allclose(f0[root], f1[root], atol=1e-4 * span) if root else True
     return bool(whole.all() and (r0 == 0).mean() >= 0.75 and same_root and not whole1.all())
@@ -406,8 +428,9 @@ def bvh_source_motion(data: BvhData, unit_m: float, frames: slice = slice(None))
     )
 
 
-def _calibration_pose(src: SourceMotion, data: BvhData, unit_m: float, joint_map: dict[str, str],
-                      use_frame0: bool) -> None:  # fmt: skip
+def _calibration_pose(
+    src: SourceMotion, data: BvhData, unit_m: float, joint_map: dict[str, str], use_frame0: bool
+) -> None:
     """Set ``src``'s rest pose to a standing one with vertical legs (in place).
 
     The pose is the CMU reference frame when there is one (a T-pose), else the offsets' pose
@@ -435,7 +458,10 @@ def _calibration_pose(src: SourceMotion, data: BvhData, unit_m: float, joint_map
             pos[j] = pos[h] + quat_apply(fix, pos[j] - pos[h])
             rest_rot[j] = quat_mul(fix, rest_rot[j])
     src.offsets = torch.stack(
-        [pos[j] - pos[p] if p >= 0 else torch.zeros(3, dtype=pos.dtype) for j, p in enumerate(parents)]
+        [
+            pos[j] - pos[p] if p >= 0 else torch.zeros(3, dtype=pos.dtype)
+            for j, p in enumerate(parents)
+        ]
     )
     src.rest_global_rot = rest_rot
 
@@ -457,7 +483,8 @@ def load_bvh(
     Returns:
         The clip at the file's frame rate (:func:`~uniphys_rl.motion.processing.prepare`
         resamples it and corrects the ground). ``meta`` holds ``format``, ``source_fps``,
-        ``unit``, ``unit_m``, ``retarget_scale``, ``dropped_reference_frame`` and
+        ``unit``, ``unit_m``, ``dropped_reference_frame``, ``floor_tilt_deg``,
+        ``retarget_scale``, ``retarget_root_offset_m``, ``foot_settle_max_m`` and
         ``bone_error_deg`` (per group, see :func:`.retarget.bone_direction_error_deg`).
 
     Raises:
@@ -472,8 +499,6 @@ def load_bvh(
     path = Path(path)
     data = parse_bvh(path)
     joint_map = cmu_joint_map(data, path)
-    if data.joints[0].parent != -1 or data.joints[0].name != joint_map["Pelvis"]:
-        raise MotionError(path, f"the root joint {data.joints[0].name!r} is not the hips")
     try:
         unit, unit_m = detect_unit(data, joint_map)
     except MotionError as err:
@@ -483,9 +508,20 @@ def load_bvh(
     _calibration_pose(src, data, unit_m, joint_map, use_frame0=drop)
     if src.num_frames < 2:
         raise MotionError(path, f"a clip needs at least 2 frames, got {src.num_frames}")
-    meta = {"format": "bvh", "source_fps": src.fps, "unit": unit, "unit_m": unit_m,
-            "dropped_reference_frame": drop}  # fmt: skip
-    motion = retarget(src, joint_map, name=name or _default_name(path), source=str(path), meta=meta)
+    feet = [joint_map[b] for b in ("L_Ankle", "R_Ankle", "L_Toe", "R_Toe") if b in joint_map]
+    src, tilt = level_floor(src, feet)
+    meta = {
+        "format": "bvh",
+        "source_fps": src.fps,
+        "unit": unit,
+        "unit_m": unit_m,
+        "dropped_reference_frame": drop,
+        "floor_tilt_deg": round(tilt, 3),
+    }
+    motion = retarget(
+        src, joint_map, name=name or _default_name(path), source=str(path), meta=meta, foot_ik=True
+    )
+    motion = settle_feet(motion)
     err = bone_direction_error_deg(src, motion, joint_map)
     motion.meta["bone_error_deg"] = {k: round(v, 3) for k, v in err.items()}
     motion.labels = clamp_labels(labels, motion.duration_s)

@@ -1,8 +1,9 @@
-"""Rotation retargeting of a source skeleton's motion onto ours by rest-pose alignment.
+"""Retargeting a source skeleton's motion onto ours by rest-pose alignment, and foot contact.
 
 Importers of skeleton formats (BVH, poselib, DeepMimic) convert their file into a
 :class:`SourceMotion` (world joint rotations in our axes, metres) and call :func:`retarget`
-with a map ``our body name -> source joint name``.
+with a map ``our body name -> source joint name``. The source's rest pose should be a standing
+pose with level feet (a T-pose or A-pose): that is what the calibration aligns with ours.
 
 Method. Let ``S_s(t)`` be the world rotation of source joint ``s``, ``R_s`` its world rotation in
 the rest pose that ``offsets`` describe, and ``C_j`` a constant *calibration* rotation of our
@@ -18,32 +19,44 @@ which is rigid in the frame of ``s``. ``C_j`` is
 * the minimal rotation ``a -> b`` for one bone;
 * for a body with a centre bone and a left/right pair (pelvis: spine + hips, chest: neck +
   shoulders), the rotation that aligns the centre bone exactly and the left-right axis as well
-  as it can (TRIAD): it keeps the body upright when two skeletons place e.g. their hip joints
-  differently relative to the pelvis;
+  as it can (TRIAD): it keeps the body upright when two skeletons place their hip or shoulder
+  joints differently relative to the trunk;
 * a Kabsch fit of the unit bone directions otherwise;
+* a turn about the vertical only for :data:`LEVEL_BODIES` (the feet: a flat foot stays flat;
+  matching the ankle -> toe direction would tilt it, as skeletons put these joints at
+  different heights above the sole);
 * the calibration of the nearest mapped ancestor for a body without mapped bones (a leaf such
-  as the toes or the head: at the source's rest pose it has the rest rotation of its parent).
+  as the toes or the hands: at the source's rest pose it has the rest rotation of its parent).
 
 Source bones of zero length (CMU's ``LHipJoint``, ``LowerBack``, ``Neck``, ``LeftShoulder``
 sit on their parents) are skipped and the bone extended to the next mapped body down the
-chain. Unmapped bodies of ours keep an identity local rotation. Local rotations are then
-``G_parent^-1 G_j``.
+chain. A body with one bone is then turned so that the bone points exactly as the source's
+(``match_bones``; this matters where source joints between the two ends rotate, as CMU's two
+neck joints for our one). Unmapped bodies of ours keep an identity local rotation. Local
+rotations are ``G_parent^-1 G_j``.
 
 Root position: ``scale * p_s(t)`` plus a constant rest offset ``d`` (rotated with the source
-root) that puts the centre of our hip joints on the source's scaled hip centre, so that our
-feet land where the source's do. ``scale`` defaults to our leg length (hip -> knee -> ankle)
-over the source's.
+root) that puts the centre of our hip joints on the source's scaled hip centre. ``scale``
+defaults to our leg length (hip -> knee -> ankle) over the source's. With ``foot_ik`` each leg
+is then bent by two-bone IK so that the ankle sits where the source's does relative to the hip,
+times ``scale``: feet touch the floor when the source's do, whatever the two skeletons'
+thigh/shin proportions and left/right asymmetries.
+
+Floor and contact (used by the BVH importer, available to the others): :func:`level_floor`
+removes a small tilt of the capture floor from a :class:`SourceMotion`; :func:`settle_feet`
+puts the feet of a retargeted :class:`Motion` on one floor during contacts and never below it.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
 from ...character.skeleton import Skeleton, default_skeleton
-from ...kinematics import forward_kinematics
+from ...kinematics import forward_kinematics, lowest_foot_height, skeleton_tensors
 from ...rotations import (
     matrix_to_quat,
     quat_apply,
@@ -56,6 +69,7 @@ from ...rotations import (
     quat_to_matrix,
 )
 from ..clip import LabelSegment, Motion, MotionError
+from ..quality import stance_mask
 
 __all__ = [
     "SourceMotion",
@@ -64,23 +78,43 @@ __all__ = [
     "retarget",
     "bone_direction_error_deg",
     "GROUPS",
+    "TRUNK",
+    "bone_group",
     "LEVEL_BODIES",
+    "level_floor",
+    "settle_feet",
 ]
 
-# bone groups (by the body at the far end of the bone) for bone_direction_error_deg
+# bone groups for bone_direction_error_deg, by the bodies at the two ends: trunk -> trunk bones
+# are "spine", trunk -> limb bones "girdle" (their direction depends on where each skeleton puts
+# its hip and shoulder joints relative to the trunk, which no rotation changes), the others by
+# the limb
+TRUNK: tuple[str, ...] = ("Pelvis", "Torso", "Spine", "Chest", "Neck", "Head")
 GROUPS: dict[str, tuple[str, ...]] = {
     "legs": ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe"),
-    "spine": ("Torso", "Spine", "Chest", "Neck", "Head"),
     "arms": (
         "L_Thorax", "L_Shoulder", "L_Elbow", "L_Wrist", "L_Hand",
         "R_Thorax", "R_Shoulder", "R_Elbow", "R_Wrist", "R_Hand",
     ),
 }  # fmt: skip
+
+
+def bone_group(body: str, child: str) -> str:
+    """``"spine"``, ``"girdle"``, ``"legs"``, ``"arms"`` or ``"other"`` for a bone of ours."""
+    if child in TRUNK:
+        return "spine"
+    if body in TRUNK:
+        return "girdle"
+    return next((g for g, names in GROUPS.items() if child in names), "other")
+
+
 # (hip, knee, ankle) chains whose length sets the default scale
 _LEG_CHAINS = (("L_Hip", "L_Knee", "L_Ankle"), ("R_Hip", "R_Knee", "R_Ankle"))
 # bodies whose rest pose is level in every humanoid skeleton (flat feet): yaw-only calibration
 LEVEL_BODIES: tuple[str, ...] = ("L_Ankle", "R_Ankle")
 _MIN_BONE_M = 2e-3  # source bones shorter than this have no direction
+# a foot joint / body is in contact while slower than this (m/s) for this long (s)
+_CONTACT_SPEED, _CONTACT_S = 0.5, 0.05
 
 
 @dataclass
@@ -154,14 +188,20 @@ class SourceMotion:
         """Raise :class:`MotionError` (naming ``where``) on inconsistent shapes."""
         J = len(self.names)
         if len(self.parents) != J or tuple(self.offsets.shape) != (J, 3):
-            raise MotionError(where, f"source skeleton: {J} names, {len(self.parents)} parents, "
-                                     f"offsets {tuple(self.offsets.shape)}")  # fmt: skip
+            raise MotionError(
+                where,
+                f"source skeleton: {J} names, {len(self.parents)} parents, "
+                f"offsets {tuple(self.offsets.shape)}",
+            )
         if any(p >= j for j, p in enumerate(self.parents)) or self.parents[0] != -1:
             raise MotionError(where, "source skeleton: parents must come before their children")
         T = self.global_rot.shape[0]
         if self.global_rot.shape[1:] != (J, 4) or tuple(self.root_pos.shape) != (T, 3):
-            raise MotionError(where, f"source motion: global_rot {tuple(self.global_rot.shape)}, "
-                                     f"root_pos {tuple(self.root_pos.shape)} for {J} joints")  # fmt: skip
+            raise MotionError(
+                where,
+                f"source motion: global_rot {tuple(self.global_rot.shape)}, "
+                f"root_pos {tuple(self.root_pos.shape)} for {J} joints",
+            )
 
 
 @dataclass(frozen=True)
@@ -176,11 +216,15 @@ class BonePair:
     src_rest: torch.Tensor  # (3,) the source's rest vector
 
 
-def _resolve(src: SourceMotion, joint_map: dict[str, str], skel: Skeleton, where: str) -> dict[int, int]:
+def _resolve(
+    src: SourceMotion, joint_map: dict[str, str], skel: Skeleton, where: str
+) -> dict[int, int]:
     bad_ours = [k for k in joint_map if k not in skel.names]
     bad_src = [v for v in joint_map.values() if v not in src.names]
     if bad_ours or bad_src:
-        raise MotionError(where, f"joint map names unknown bodies {bad_ours} / source joints {bad_src}")
+        raise MotionError(
+            where, f"joint map names unknown bodies {bad_ours} / source joints {bad_src}"
+        )
     if skel.names[0] not in joint_map:
         raise MotionError(where, f"joint map must map our root body {skel.names[0]!r}")
     return {skel.index(k): src.names.index(v) for k, v in joint_map.items()}
@@ -195,8 +239,9 @@ def _children(parents: Iterable[int]) -> dict[int, list[int]]:
     return out
 
 
-def bone_pairs(src: SourceMotion, joint_map: dict[str, str], skeleton: Skeleton | None = None,
-               where: str = "") -> list[BonePair]:  # fmt: skip
+def bone_pairs(
+    src: SourceMotion, joint_map: dict[str, str], skeleton: Skeleton | None = None, where: str = ""
+) -> list[BonePair]:
     """Our mapped bones and their source counterparts (see the module docstring)."""
     skel = skeleton or default_skeleton()
     m = _resolve(src, joint_map, skel, where)
@@ -213,7 +258,7 @@ def bone_pairs(src: SourceMotion, joint_map: dict[str, str], skeleton: Skeleton 
         stack = list(kids[j])
         while stack:
             k = stack.pop(0)
-            if k not in m:
+            if k not in m:  # our unmapped body moves rigidly with j: the bone goes on through it
                 stack[:0] = kids[k]
                 continue
             b = src_rest[m[k]] - src_rest[m[j]]
@@ -270,8 +315,9 @@ def _leg_length(pos: torch.Tensor, chain: tuple[int, int, int]) -> float:
     return float((pos[k] - pos[h]).norm() + (pos[a] - pos[k]).norm())
 
 
-def _default_scale(pairs: list[BonePair], m: dict[int, int], src_rest: torch.Tensor,
-                   skel: Skeleton) -> float:  # fmt: skip
+def _default_scale(
+    pairs: list[BonePair], m: dict[int, int], src_rest: torch.Tensor, skel: Skeleton
+) -> float:
     our_rest = torch.zeros(skel.num_bodies, 3, dtype=torch.float64)
     our_off = skel.offsets(dtype=torch.float64)
     for i, p in enumerate(skel.parents):
@@ -302,6 +348,7 @@ def retarget(
     scale: float | None = None,
     level_bodies: Iterable[str] = LEVEL_BODIES,
     match_bones: bool = True,
+    foot_ik: bool = False,
 ) -> Motion:
     """Retarget a source motion onto our skeleton (see the module docstring).
 
@@ -317,6 +364,10 @@ def retarget(
         match_bones: turn each body with one mapped bone (outside ``level_bodies``) so that the
             bone points exactly along the source's, also where source joints between the two
             ends rotate (a no-op for bones rigid in the source joint's frame).
+        foot_ik: bend each leg (hip and knee, the foot's world rotation kept) so that the
+            ankle is where the source's is relative to the hip, times ``scale``: the feet then
+            touch the floor when the source's do, whatever the two skeletons' leg proportions
+            (thigh and shin then deviate a little from the source's directions).
 
     Returns:
         A :class:`Motion` at the source's frame rate, ``T`` frames.
@@ -364,10 +415,6 @@ def retarget(
             g = quat_mul(quat_from_two_vectors(ours, theirs), g)
         world.append(g)
     world_t = torch.stack(world, dim=1)
-    local = world_t.clone()
-    for j, p in enumerate(skel.parents):
-        if p >= 0:
-            local[:, j] = quat_mul(quat_conj(world_t[:, p]), world_t[:, j])
 
     # root: put the centre of our hips on the source's scaled hip centre
     s_root = m[0]
@@ -378,6 +425,15 @@ def retarget(
         d = torch.stack([scale * p.src_rest - c0 @ p.ours_rest for p in hips]).mean(0)
     rot_root = quat_mul(g_src[:, s_root], rest_inv[s_root].expand(T, 4))
     root_pos = scale * src_pos[:, s_root] + quat_apply(rot_root, d.expand(T, 3))
+
+    if foot_ik:
+        pos, _ = forward_kinematics(root_pos, _local_from_world(world_t, skel.parents), skel)
+        for chain in _LEG_CHAINS:
+            if all(n in skel.names and skel.index(n) in m for n in chain):
+                h, k, a = (skel.index(n) for n in chain)
+                target = pos[:, h] + scale * (src_pos[:, m[a]] - src_pos[:, m[h]])
+                _leg_ik(world_t, pos, skel, (h, k, a), target)
+    local = _local_from_world(world_t, skel.parents)
 
     meta = dict(meta or {})
     meta.setdefault("source_fps", float(src.fps))
@@ -394,6 +450,98 @@ def retarget(
     )
 
 
+def _local_from_world(world: torch.Tensor, parents: tuple[int, ...]) -> torch.Tensor:
+    local = world.clone()
+    for j, p in enumerate(parents):
+        if p >= 0:
+            local[:, j] = quat_mul(quat_conj(world[:, p]), world[:, j])
+    return local
+
+
+def _axis_angle(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    half = 0.5 * angle[..., None]
+    return torch.cat((torch.cos(half), torch.sin(half) * axis), dim=-1)
+
+
+def _leg_ik(
+    world: torch.Tensor,
+    pos: torch.Tensor,
+    skel: Skeleton,
+    chain: tuple[int, int, int],
+    target: torch.Tensor,
+    iterations: int = 3,
+) -> None:
+    """Two-bone IK of one leg: the ankle ``chain[2]`` onto ``target (T, 3)``.
+
+    In place on the world rotations ``world (T, B, 4)`` (``pos (T, B, 3)``: their body
+    positions; only the hip's is used). The knee turns in the leg's bending plane (about the
+    knee frame's hinge axis -y when the leg is nearly straight) to the length hip -> target,
+    then the leg swings about the hip onto the target (the minimal rotation, so the knee keeps
+    its direction); repeated ``iterations`` times. The foot keeps its world rotation.
+    """
+    h, k, a = chain
+    off = skel.offsets(dtype=world.dtype)
+    o_k, o_a = off[k].expand_as(target), off[a].expand_as(target)
+    l_thigh, l_shin = float(off[k].norm()), float(off[a].norm())
+    ph = pos[:, h]
+    reach = (target - ph).norm(dim=-1)
+    reach = reach.clamp(abs(l_thigh - l_shin) + 1e-4, 0.9995 * (l_thigh + l_shin))
+    cos_want = ((l_thigh**2 + l_shin**2 - reach**2) / (2 * l_thigh * l_shin)).clamp(-1.0, 1.0)
+    hinge = torch.tensor([0.0, -1.0, 0.0], dtype=world.dtype).expand_as(target)
+    foot = world[:, a].clone()
+    for _ in range(iterations):
+        pk = ph + quat_apply(world[:, h], o_k)
+        u, w = ph - pk, quat_apply(world[:, k], o_a)
+        cos_now = torch.nn.functional.cosine_similarity(u, w, dim=-1).clamp(-1.0, 1.0)
+        n = torch.linalg.cross(u, w, dim=-1)
+        straight = n.norm(dim=-1) < 0.09 * u.norm(dim=-1) * w.norm(dim=-1)  # within ~5 deg
+        axis = quat_apply(world[:, k], hinge)
+        u_hat = u / u.norm(dim=-1, keepdim=True)
+        axis = axis - (axis * u_hat).sum(-1, keepdim=True) * u_hat
+        n = torch.where(straight[:, None], axis, n)
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        bend = _axis_angle(n, torch.acos(cos_want) - torch.acos(cos_now))
+        world[:, k] = quat_mul(bend, world[:, k])
+        pa = pk + quat_apply(world[:, k], o_a)
+        swing = quat_from_two_vectors(pa - ph, target - ph)
+        world[:, h] = quat_mul(swing, world[:, h])
+        world[:, k] = quat_mul(swing, world[:, k])
+    world[:, a] = foot
+
+
+def _error_bones(src: SourceMotion, m: dict[int, int], skel: Skeleton):
+    """``(body, child, src_from, src_to)``: each bone of ours and the source segment it follows.
+
+    The bone runs from a mapped body to its nearest mapped ancestor; its source segment from
+    ``map(body)`` to ``map(child)``, or, where those two joints coincide, on to the mean of the
+    joints of ``child``'s nearest mapped descendants.
+    """
+    kids = _children(skel.parents)
+    src_rest = src.rest_positions().double()
+    out = []
+    for k in sorted(m):
+        j = skel.parents[k]
+        while j >= 0 and j not in m:
+            j = skel.parents[j]
+        if j < 0:
+            continue
+        ends, frontier = [m[k]], [k]
+        while float((src_rest[ends].mean(0) - src_rest[m[j]]).norm()) < _MIN_BONE_M and frontier:
+            nxt = []
+            for b in frontier:
+                stack = list(kids[b])
+                while stack:
+                    c = stack.pop(0)
+                    if c in m:
+                        nxt.append(c)
+                    else:
+                        stack[:0] = kids[c]
+            frontier, ends = nxt, [m[c] for c in nxt]
+        if frontier:
+            out.append((j, k, m[j], ends))
+    return out
+
+
 def bone_direction_error_deg(
     src: SourceMotion,
     motion: Motion,
@@ -403,31 +551,240 @@ def bone_direction_error_deg(
 ) -> dict[str, float]:
     """Mean angle (degrees, over frames and bones) between our bones and the source's.
 
-    ``motion`` must be :func:`retarget`'s output for ``src`` (same frames). Bones are those of
-    :func:`bone_pairs`; groups are :data:`GROUPS` (by the bone's far body) and ``"all"``;
+    ``motion`` must be :func:`retarget`'s output for ``src`` (same frames). For each bone of
+    ours between mapped bodies ``j -> k``, the source's direction is ``map(j) -> map(k)``
+    (continued to ``k``'s next mapped bodies where the two source joints coincide, as CMU's
+    ``Hips`` and ``LowerBack``). Groups are those of :func:`bone_group`, and ``"all"``;
     ``"max_bone"`` is the largest per-bone mean. A group without bones is absent. With
     ``per_bone``, also ``"<body>-><child>"`` entries: the mean error of each bone.
     """
     skel = skeleton or default_skeleton()
-    pairs = bone_pairs(src, joint_map, skel, motion.source or motion.name)
+    m = _resolve(src, joint_map, skel, motion.source or motion.name)
     if motion.num_frames != src.num_frames:
         raise ValueError(f"motion has {motion.num_frames} frames, the source {src.num_frames}")
     body_pos, _ = forward_kinematics(motion.root_pos.double(), motion.local_rot.double(), skel)
     src_pos = src.joint_positions().double()
     errs: dict[str, float] = {}
-    for p in pairs:
-        a = body_pos[:, p.child] - body_pos[:, p.body]
-        b = src_pos[:, p.src_child] - src_pos[:, p.src_body]
+    groups: dict[str, list[float]] = {}
+    for j, k, s_from, s_to in _error_bones(src, m, skel):
+        a = body_pos[:, k] - body_pos[:, j]
+        b = src_pos[:, s_to].mean(1) - src_pos[:, s_from]
         cos = torch.nn.functional.cosine_similarity(a, b, dim=-1).clamp(-1.0, 1.0)
-        errs[f"{skel.names[p.body]}->{skel.names[p.child]}"] = float(torch.rad2deg(torch.acos(cos)).mean())
-    out: dict[str, float] = {}
-    for g, members in GROUPS.items():
-        vals = [v for k, v in errs.items() if k.split("->")[1] in members]
-        if vals:
-            out[g] = sum(vals) / len(vals)
+        body, child = skel.names[j], skel.names[k]
+        errs[f"{body}->{child}"] = e = float(torch.rad2deg(torch.acos(cos)).mean())
+        groups.setdefault(bone_group(body, child), []).append(e)
+    out = {g: sum(v) / len(v) for g, v in groups.items()}
     if errs:
         out["all"] = sum(errs.values()) / len(errs)
         out["max_bone"] = max(errs.values())
     if per_bone:
         out.update(errs)
     return out
+
+
+# ---- floor and foot contact --------------------------------------------------------------------
+
+
+def _stance_segments(points: torch.Tensor, fps: float, speed: float, min_s: float) -> torch.Tensor:
+    """``(T, K)`` mask of frames where points ``(T, K, 3)`` move slower than ``speed`` m/s."""
+    vel = torch.zeros_like(points)
+    if points.shape[0] > 2:
+        vel[1:-1] = (points[2:] - points[:-2]) * (0.5 * fps)
+        vel[0], vel[-1] = vel[1], vel[-2]
+    return stance_mask(vel.norm(dim=-1), speed, max(3, round(min_s * fps)))
+
+
+def level_floor(
+    src: SourceMotion, foot_joints: list[str], max_tilt_deg: float = 5.0
+) -> tuple[SourceMotion, float]:
+    """Undo a small tilt of the capture's floor, seen in the foot contacts (e.g. CMU 07, 08).
+
+    A plane (one slope, an intercept per joint) is fitted to the positions of ``foot_joints``
+    during their contacts; slopes are only fitted along horizontal directions in which the
+    contacts spread over more than 0.6 m. The motion is turned about the contacts' centre to
+    level that plane when its tilt is between 0.2 and ``max_tilt_deg`` degrees and it fits to
+    2 cm (no turn on stairs, slopes or too few contacts).
+
+    Returns:
+        The levelled motion (or ``src`` itself) and the tilt removed, in degrees.
+    """
+    idx = [src.names.index(n) for n in foot_joints]
+    pts = src.joint_positions()[:, idx]  # (T, K, 3)
+    mask = _stance_segments(pts, src.fps, _CONTACT_SPEED, _CONTACT_S)
+    rows, z = [], []
+    for k in range(len(idx)):
+        for a, b in _mask_segments(mask[:, k]):
+            p = pts[a:b, k].median(dim=0).values
+            rows.append((float(p[0]), float(p[1]), k))
+            z.append(float(p[2]))
+    if len(rows) < 4:
+        return src, 0.0
+    xy = torch.tensor([r[:2] for r in rows], dtype=torch.float64)
+    centre = xy.mean(0)
+    evals, evecs = torch.linalg.eigh(torch.cov((xy - centre).T))
+    axes = [evecs[:, i] for i in range(2) if 4 * float(evals[i].clamp_min(0)) ** 0.5 > 0.6]
+    if not axes:
+        return src, 0.0
+    onehot = torch.zeros(len(rows), len(idx), dtype=torch.float64)
+    onehot[torch.arange(len(rows)), torch.tensor([r[2] for r in rows])] = 1.0
+    design = torch.cat([((xy - centre) @ ax)[:, None] for ax in axes] + [onehot], dim=1)
+    zt = torch.tensor(z, dtype=torch.float64)
+    sol = torch.linalg.lstsq(design, zt[:, None]).solution[:, 0]
+    resid = zt - design @ sol
+    grad = sum(float(sol[i]) * axes[i] for i in range(len(axes)))
+    tilt = math.degrees(math.atan(float(grad.norm())))
+    if not (0.2 <= tilt <= max_tilt_deg) or float(resid.abs().max()) > 0.02:
+        return src, 0.0
+    normal = torch.tensor([-float(grad[0]), -float(grad[1]), 1.0], dtype=torch.float64)
+    fix = quat_from_two_vectors(normal, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    T = src.num_frames
+    pivot = torch.tensor([float(centre[0]), float(centre[1]), 0.0], dtype=torch.float64)
+    root = quat_apply(fix.expand(T, 4), src.root_pos.double() - pivot) + pivot
+    rot = quat_mul(fix.expand(T, len(src.names), 4), src.global_rot.double())
+    return replace(src, global_rot=rot, root_pos=root), tilt
+
+
+def _mask_segments(mask: torch.Tensor) -> list[tuple[int, int]]:
+    idx = torch.nonzero(
+        torch.diff(
+            mask.int(),
+            prepend=torch.zeros(1, dtype=torch.int32),
+            append=torch.zeros(1, dtype=torch.int32),
+        )
+    )[:, 0]
+    return [(int(idx[i]), int(idx[i + 1])) for i in range(0, len(idx), 2)]
+
+
+def _ramp(segments: list[tuple[int, int, float]], T: int, blend: int) -> torch.Tensor:
+    """Per-segment constants, blended linearly to 0 over ``blend`` frames around each one."""
+    out = torch.zeros(T, dtype=torch.float64)
+    weight = torch.zeros(T, dtype=torch.float64)
+    t = torch.arange(T, dtype=torch.float64)
+    for a, b, v in segments:
+        dist = torch.clamp(torch.maximum(a - t, t - (b - 1)), min=0.0)
+        w = (1.0 - dist / (blend + 1)).clamp_min(0.0)
+        out += w * v
+        weight += w
+    return torch.where(weight > 1, out / weight.clamp_min(1e-9), out)
+
+
+def _toe_heights(
+    pos_toe: torch.Tensor, rot_toe: torch.Tensor, corners: torch.Tensor
+) -> torch.Tensor:
+    """Lowest corner height ``(T,)`` of the toe box."""
+    T = pos_toe.shape[0]
+    pts = pos_toe[:, None] + quat_apply(rot_toe[:, None].expand(T, 8, 4), corners.expand(T, 8, 3))
+    return pts[..., 2].amin(-1)
+
+
+def _lifted_toes(
+    rot: torch.Tensor,
+    pos_toe: torch.Tensor,
+    corners: torch.Tensor,
+    floor: float,
+    smooth: int = 0,
+    max_deg: float = 75.0,
+) -> torch.Tensor:
+    """Toe world rotations ``(T, 4)`` bent up about the hinge (local -y) by the least angle
+    (1 degree steps, at most ``max_deg``) that keeps the toe box above ``floor``; the angles
+    are smoothed over ``2 smooth + 1`` frames (never below the least angle)."""
+    if not bool((_toe_heights(pos_toe, rot, corners) < floor).any()):
+        return rot
+    hinge = torch.tensor([0.0, -1.0, 0.0], dtype=rot.dtype)
+    angle = torch.full((rot.shape[0],), float(max_deg), dtype=rot.dtype)
+    best_h = torch.full_like(angle, -1e9)
+    best_deg = torch.zeros_like(angle)
+    done = torch.zeros(rot.shape[0], dtype=torch.bool)
+    for deg in range(int(max_deg) + 1):
+        q = quat_mul(
+            rot, _axis_angle(hinge, torch.tensor(math.radians(deg), dtype=rot.dtype)).expand_as(rot)
+        )
+        h = _toe_heights(pos_toe, q, corners)
+        ok = ~done & (h >= floor)
+        angle[ok] = deg
+        better = ~done & (h > best_h)
+        best_h[better], best_deg[better] = h[better], deg
+        done |= ok
+        if bool(done.all()):
+            break
+    angle = torch.where(done, angle, best_deg)
+    angle = _smooth_above(angle, smooth)
+    return quat_mul(rot, _axis_angle(hinge.expand_as(rot[:, 1:]), torch.deg2rad(angle)))
+
+
+def _smooth_above(x: torch.Tensor, half: int) -> torch.Tensor:
+    """A smooth signal ``>= x (T,)``: running max, then running mean, over ``2 half + 1``."""
+    if half < 1 or x.numel() < 2:
+        return x
+    k = 2 * half + 1
+    pad = torch.nn.functional.pad(x[None, None], (half, half), mode="replicate")
+    top = torch.nn.functional.max_pool1d(pad, k, stride=1)
+    pad = torch.nn.functional.pad(top, (half, half), mode="replicate")
+    return torch.nn.functional.avg_pool1d(pad, k, stride=1)[0, 0]
+
+
+def settle_feet(
+    motion: Motion,
+    skeleton: Skeleton | None = None,
+    stance_speed: float = 0.5,
+    blend_s: float = 0.15,
+    max_shift_m: float = 0.06,
+) -> Motion:
+    """Put the feet on one floor during their contacts, and never below it.
+
+    A foot body is in contact while it is slow and its lowest point is within 10 cm of the
+    clip's lowest (so that the slow top of a jump is no contact). The floor is the median height
+    of the lowest foot point while a foot is flat (ankle and toe bodies both in contact; any
+    contact when there is no such frame, as in running). Then, per foot: each contact is moved
+    vertically so that its median lowest point (toes bent up where they would dip) is on the
+    floor, blended over ``blend_s`` before and after (contacts that would move more than
+    ``max_shift_m`` are left alone); the heel box is lifted where it would still go below the
+    floor; the leg reaches the moved ankle by two-bone IK (the foot's rotation kept); last, the
+    toes bend up (about their hinge, up to 75 degrees) where their box would dip below the
+    floor. Heights stay in the clip's own coordinates (ground correction comes later). Records
+    ``meta["foot_settle_max_m"]``, the largest vertical move of an ankle.
+    """
+    skel = skeleton or default_skeleton()
+    root = motion.root_pos.double()
+    pos, world = forward_kinematics(root, motion.local_rot.double(), skel)
+    st = skeleton_tensors(skel, pos)
+    corners = st.foot_corners.double()  # (4, 8, 3): L_Ankle, L_Toe, R_Ankle, R_Toe
+    heights = lowest_foot_height(pos, world, skel)
+    slow = _stance_segments(pos[:, st.foot_ids], motion.fps, stance_speed, _CONTACT_S)
+    contact = slow & (heights < heights.min() + 0.10)
+    flat = torch.cat((contact[:, 0] & contact[:, 1], contact[:, 2] & contact[:, 3]))
+    low = torch.cat((heights[:, :2].amin(-1), heights[:, 2:].amin(-1)))
+    if int(flat.sum()) < 3:  # no flat foot (running): any contact
+        flat = torch.cat((contact[:, 0] | contact[:, 1], contact[:, 2] | contact[:, 3]))
+        if int(flat.sum()) < 3:
+            return motion
+    floor = float(low[flat].median())
+    T = motion.num_frames
+    blend = max(1, round(blend_s * motion.fps))
+    smooth = round(0.03 * motion.fps)
+    moved = 0.0
+    for side, (ia, it) in enumerate(((0, 1), (2, 3))):
+        hip, knee, ankle, toe = (
+            skel.index(f"{'LR'[side]}_{b}") for b in ("Hip", "Knee", "Ankle", "Toe")
+        )
+        toe_rot = _lifted_toes(world[:, toe], pos[:, toe], corners[it], floor, smooth)
+        h_foot = torch.minimum(heights[:, ia], _toe_heights(pos[:, toe], toe_rot, corners[it]))
+        segs = []
+        for a, b in _mask_segments(contact[:, ia] | contact[:, it]):
+            shift = floor - float(h_foot[a:b].median())
+            if abs(shift) <= max_shift_m:
+                segs.append((a, b, shift))
+        lift = torch.maximum(_ramp(segs, T, blend), floor - h_foot)
+        lift = _smooth_above(lift, smooth)
+        target = pos[:, ankle].clone()
+        target[:, 2] += lift
+        _leg_ik(world, pos, skel, (hip, knee, ankle), target)
+        moved = max(moved, float(lift.abs().max()))
+    pos, _ = forward_kinematics(root, _local_from_world(world, skel.parents), skel)
+    for side, it in ((0, 1), (1, 3)):
+        toe = skel.index(f"{'LR'[side]}_Toe")
+        world[:, toe] = _lifted_toes(world[:, toe], pos[:, toe], corners[it], floor, smooth)
+    local = quat_normalize(_local_from_world(world, skel.parents)).to(motion.local_rot.dtype)
+    return replace(
+        motion, local_rot=local, meta=dict(motion.meta, foot_settle_max_m=round(moved, 4))
+    )

@@ -1,0 +1,161 @@
+import math
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from uniphys_rl.envs import EnvCfg, HumanoidEnv, pd_action_map
+from uniphys_rl.motion import MotionLib, demo_motions
+from uniphys_rl.rotations import quat_apply, quat_from_yaw
+from uniphys_rl.tasks import TrackingCfg, TrackingTask
+from uniphys_rl.tasks.observations import proprioception
+
+
+@pytest.fixture(scope="module")
+def lib():
+    return MotionLib.from_motions(demo_motions(seconds=3.0))
+
+
+def _env(lib, n=2, **task_kw):
+    return HumanoidEnv(
+        TrackingTask(lib, TrackingCfg(**task_kw)),
+        EnvCfg(num_envs=n, backend_kwargs={"num_threads": 1}),
+    )
+
+
+def test_specs_and_rollout(lib):
+    env = _env(lib)
+    check_env_specs(env)
+    td = env.rollout(5, break_when_any_done=False)
+    assert td["next", "proprio"].shape == (2, 5, 358)
+    assert td["next", "goal"].shape == (2, 5, 576)
+    assert td["next", "metrics", "body_pos_error_m"].shape == (2, 5, 24)
+    assert set(td["next", "reward_terms"].keys()) == {
+        "r_pos",
+        "r_rot",
+        "r_lin_vel",
+        "r_ang_vel",
+        "power_penalty",
+    }
+
+
+def test_reset_starts_on_the_reference(lib):
+    env = _env(lib)
+    env.set_seed(3)
+    env.reset()
+    ref = env.task.ref
+    assert (env.state.body_pos - ref["body_pos"]).norm(dim=-1).max() < 1e-4
+    assert env.state.body_pos[:, 0, :2].abs().max() < 1e-5  # each episode starts at the origin
+
+
+def test_pd_action_map():
+    from uniphys_rl.character import default_skeleton
+
+    sk = default_skeleton()
+    off, scale = pd_action_map(sk)
+    assert scale[sk.dof_index("L_Knee", "y")] == 5.0 and scale[sk.dof_index("R_Knee", "y")] == 5.0
+    assert scale[sk.dof_index("L_Hip", "y")] == pytest.approx(math.pi)
+    assert (off == 0).all()
+
+
+def test_tracking_the_reference_with_ideal_targets_gives_high_reward(lib):
+    """PD targets at the reference's next DoF positions hold the idle clip closely for a second
+    (open-loop PD cannot balance a walk: that is what the tracker learns)."""
+    env = _env(lib, random_start=False, random_heading=False)
+    idle = lib.index("demo/idle")
+    env.task.set_next_motions(torch.tensor([idle, idle]))
+    td = env.reset()
+    for _ in range(30):
+        target = env.task.ref_next["qpos"][:, 7:]
+        td["action"] = ((target - env.pd_offset) / env.pd_scale).clamp(-1, 1)
+        td = env.step(td)["next"]
+        assert not td["done"].any()
+    assert td["metrics", "mpjpe_global_mm"].max() < 150
+    assert td["reward_terms", "r_pos"].min() > 0.05
+
+
+def test_partial_reset_only_touches_masked_envs(lib):
+    env = _env(lib, n=3)
+    td = env.reset()
+    td["action"] = torch.zeros(3, 69)
+    td = env.step(td)["next"]
+    before = env.state.qpos.clone()
+    steps = env.step_count.clone()
+    td["_reset"] = torch.tensor([[False], [True], [False]])
+    env.reset(td)
+    after = env.state.qpos
+    assert torch.equal(after[0], before[0]) and torch.equal(after[2], before[2])
+    assert not torch.equal(after[1], before[1])
+    assert env.step_count.tolist() == [steps[0].item(), 0, steps[2].item()]
+
+
+def test_episode_ends_at_clip_end_and_reports_success(lib):
+    env = _env(
+        lib,
+        random_start=False,
+        random_heading=False,
+        termination_distance_m=None,
+        success_threshold_m=10.0,
+    )
+    idle = lib.index("demo/idle")  # easy to hold with open-loop PD targets
+    env.task.set_next_motions(torch.tensor([idle, idle]))
+    td = env.reset()
+    n = int(lib.lengths[idle]) - 1
+    for t in range(n):
+        td["action"] = ((env.task.ref_next["qpos"][:, 7:] - env.pd_offset) / env.pd_scale).clamp(
+            -1, 1
+        )
+        td = env.step(td)["next"]
+        if t < n - 1:
+            assert not td["truncated"].any()
+    assert td["truncated"].all() and td["metrics", "clip_finished"].all()
+    assert td["metrics", "tracking_success"].all()
+
+
+def test_nonfinite_env_is_terminated_and_isolated(lib):
+    env = _env(lib, n=2)
+    td = env.reset()
+    qpos, qvel = env.state.qpos.clone(), env.state.qvel.clone()
+    qvel[1, 6:] = float("nan")
+    env.sim.reset_mask(torch.tensor([False, True]), qpos, qvel)
+    td["action"] = torch.zeros(2, 69)
+    out = env.step(td)["next"]
+    assert out["nonfinite"].tolist() == [False, True]
+    assert out["terminated"][1].item() and not out["terminated"][0].item()
+    assert torch.isfinite(out["proprio"]).all() and torch.isfinite(out["reward"]).all()
+    assert env.nonfinite_resets == 1
+    out["_reset"] = out["done"].clone()
+    env.reset(out)
+    assert torch.isfinite(env.state.qpos).all()
+
+
+def test_proprioception_is_heading_invariant(lib):
+    env = _env(lib)
+    env.reset()
+    s = env.state
+    q = quat_from_yaw(torch.tensor(0.7)).expand(2, 24, 4)
+    rot = lambda v: quat_apply(q, v)  # noqa: E731
+    from uniphys_rl.rotations import quat_mul
+
+    p0 = proprioception(s.body_pos, s.body_rot, s.body_lin_vel, s.body_ang_vel)
+    p1 = proprioception(
+        rot(s.body_pos) + 1.0 * torch.tensor([1.0, 2.0, 0.0]),
+        quat_mul(q, s.body_rot),
+        rot(s.body_lin_vel),
+        rot(s.body_ang_vel),
+    )
+    assert torch.allclose(p0, p1, atol=1e-4)
+
+
+def test_pd_hold_30s_does_not_drift(lib):
+    env = _env(lib, n=2, termination_distance_m=None, success_threshold_m=100.0)
+    from uniphys_rl.sim.backends import rest_state
+
+    env.reset()
+    env.sim.reset(*rest_state(2))
+    z0 = env.state.body_pos[:, 0, 2].clone()
+    for _ in range(30 * 30):
+        env.sim.set_targets(torch.zeros(2, 69))
+        env.sim.step()
+    assert (env.state.body_pos[:, 0, 2] - z0).abs().max() < 0.05
+    assert env.state.body_pos[:, 0, :2].abs().max() < 0.05
