@@ -59,6 +59,27 @@ class SkeletonTensors:
             signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
             corners.append(np.asarray(g.pos) + signs * np.asarray(g.size))
         self.foot_corners = torch.tensor(np.stack(corners), dtype=dtype, device=device)  # (4, 8, 3)
+        parents = np.asarray(self.parents)
+        depth = np.zeros(len(parents), dtype=np.int64)
+        for i, p in enumerate(parents):
+            depth[i] = 0 if p < 0 else depth[p] + 1
+        # bodies grouped by depth: FK runs one batched step per tree level, not per body
+        self.levels = [
+            (
+                torch.tensor(np.flatnonzero(depth == d), device=device),
+                torch.tensor(parents[depth == d], device=device),
+            )
+            for d in range(1, int(depth.max()) + 1)
+        ]
+        self.parent_ids = torch.tensor(parents[1:], device=device)
+        # ancestors[j, k] = 1 if non-root body k is on the path from the root to body j (k <= j)
+        anc = np.zeros((len(parents), len(parents) - 1))
+        for j in range(1, len(parents)):
+            k = j
+            while k > 0:
+                anc[j, k - 1] = 1.0
+                k = parents[k]
+        self.ancestors = torch.tensor(anc, dtype=dtype, device=device)  # (B, B-1)
 
 
 @lru_cache(maxsize=32)
@@ -94,16 +115,13 @@ def forward_kinematics(
         ``body_pos (..., B, 3)`` and ``body_rot (..., B, 4)`` in the world frame.
     """
     st = skeleton_tensors(skeleton, root_pos)
-    pos: list[torch.Tensor] = []
-    rot: list[torch.Tensor] = []
-    for i, p in enumerate(st.parents):
-        if p < 0:
-            pos.append(root_pos)
-            rot.append(local_rot[..., i, :])
-        else:
-            pos.append(pos[p] + quat_apply(rot[p], st.offsets[i].expand_as(root_pos)))
-            rot.append(quat_mul(rot[p], local_rot[..., i, :]))
-    return torch.stack(pos, dim=-2), torch.stack(rot, dim=-2)
+    rot = local_rot.clone()
+    for ids, parents in st.levels:
+        rot[..., ids, :] = quat_mul(rot[..., parents, :], local_rot[..., ids, :])
+    # position of each body = root + sum over its ancestors k of R_parent(k) * offset_k
+    steps = quat_apply(rot[..., st.parent_ids, :], st.offsets[1:].expand(*rot.shape[:-2], -1, 3))
+    pos = root_pos[..., None, :] + torch.einsum("jk,...kc->...jc", st.ancestors, steps)
+    return pos, rot
 
 
 def velocity_kinematics(
@@ -126,38 +144,27 @@ def velocity_kinematics(
         ``body_lin_vel (..., B, 3)`` and ``body_ang_vel (..., B, 3)``.
     """
     st = skeleton_tensors(skeleton, body_pos)
-    euler = dof_pos.reshape(*dof_pos.shape[:-1], -1, 3)
-    rate = dof_vel.reshape(*dof_vel.shape[:-1], -1, 3)
-    ex = torch.zeros_like(root_lin_vel)
-    ex[..., 0] = 1.0
-    ey = torch.zeros_like(root_lin_vel)
+    a = dof_pos.reshape(*dof_pos.shape[:-1], -1, 3)
+    r = dof_vel.reshape(*dof_vel.shape[:-1], -1, 3)
+    zero = torch.zeros_like(a[..., 0])
+    # hinge axes of every joint in its parent's frame: x, Rx(a) y, Rx(a) Ry(b) z
+    qx = euler_xyz_to_quat(torch.stack((a[..., 0], zero, zero), -1))
+    qxy = euler_xyz_to_quat(torch.stack((a[..., 0], a[..., 1], zero), -1))
+    ey = torch.zeros_like(a)
     ey[..., 1] = 1.0
-    ez = torch.zeros_like(root_lin_vel)
+    ez = torch.zeros_like(a)
     ez[..., 2] = 1.0
-    lin: list[torch.Tensor] = []
-    ang: list[torch.Tensor] = []
-    for i, p in enumerate(st.parents):
-        if p < 0:
-            lin.append(root_lin_vel)
-            ang.append(root_ang_vel)
-            continue
-        a = euler[..., i - 1, :]
-        r = rate[..., i - 1, :]
-        q_p = body_rot[..., p, :]
-        qx = euler_xyz_to_quat(
-            torch.stack((a[..., 0], torch.zeros_like(a[..., 0]), torch.zeros_like(a[..., 0])), -1)
-        )
-        qxy = euler_xyz_to_quat(
-            torch.stack((a[..., 0], a[..., 1], torch.zeros_like(a[..., 0])), -1)
-        )
-        w_local = (
-            r[..., 0:1] * ex + r[..., 1:2] * quat_apply(qx, ey) + r[..., 2:3] * quat_apply(qxy, ez)
-        )
-        w = ang[p] + quat_apply(q_p, w_local)
-        v = lin[p] + torch.linalg.cross(ang[p], body_pos[..., i, :] - body_pos[..., p, :], dim=-1)
-        lin.append(v)
-        ang.append(w)
-    return torch.stack(lin, dim=-2), torch.stack(ang, dim=-2)
+    w_rel = quat_apply(qx, ey) * r[..., 1:2] + quat_apply(qxy, ez) * r[..., 2:3]
+    w_rel[..., 0] = w_rel[..., 0] + r[..., 0]
+    # world angular velocity of each joint relative to its parent, summed over ancestors
+    dw = quat_apply(body_rot[..., st.parent_ids, :], w_rel)  # (..., B-1, 3)
+    ang = root_ang_vel[..., None, :] + torch.einsum("jk,...kc->...jc", st.ancestors, dw)
+    # v_j = v_parent + w_parent x (p_j - p_parent), summed over ancestors
+    dv = torch.linalg.cross(
+        ang[..., st.parent_ids, :], body_pos[..., 1:, :] - body_pos[..., st.parent_ids, :], dim=-1
+    )
+    lin = root_lin_vel[..., None, :] + torch.einsum("jk,...kc->...jc", st.ancestors, dv)
+    return lin, ang
 
 
 def dof_from_local_rot(local_rot: torch.Tensor, time_dim: int | None = None) -> torch.Tensor:

@@ -19,5 +19,8 @@ __all__ = [
     "rotate_heading",
     "foot_metrics",
     "demo_motions",
+    "demo_motion",
     "DEMO_CLIPS",
+    "DEMO_PARAMS",
+    "GaitParams",
 ]

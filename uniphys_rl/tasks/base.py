@@ -73,7 +73,8 @@ class Task(abc.ABC):
         """
 
     def after_step(self) -> None:
-        """Advance the task's clock by one control step (before observing)."""
+        """Advance the task's clock by one control step (before observing); default: no clock."""
+        return None
 
     @abc.abstractmethod
     def observe(self, state: SimState) -> dict[str, torch.Tensor]:

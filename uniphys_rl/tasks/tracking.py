@@ -163,15 +163,18 @@ class TrackingTask(Task):
         self.time = torch.where(mask, t0, self.time)
         self.heading = torch.where(mask, yaw, self.heading)
         # place each new episode's start root above the world origin
-        start = self.lib.get_state(self.motion_ids, self.time, heading=self.heading)["root_pos"]
+        start = self.lib.get_state(self.motion_ids, self.time, heading=self.heading).select(
+            *_STATE_KEYS
+        )
         off = torch.zeros(n, 3, device=dev)
-        off[:, :2] = -start[:, :2]
+        off[:, :2] = -start["qpos"][:, :2]
         self.offset = torch.where(mask[:, None], off, self.offset)
+        start["body_pos"] = start["body_pos"] + self.offset[:, None]
+        start["qpos"] = torch.cat((start["qpos"][:, :3] + self.offset, start["qpos"][:, 3:]), -1)
         self.max_err = torch.where(mask, torch.zeros_like(self.max_err), self.max_err)
         m = mask[:, None]
-        new_ref = self._query(self.time)
         new_next = self._query(self.time + self.control_dt)
-        self.ref = new_ref.apply(
+        self.ref = start.apply(
             lambda a, b: torch.where(m.view(-1, *[1] * (a.dim() - 1)), a, b), self.ref
         )
         self.ref_next = new_next.apply(

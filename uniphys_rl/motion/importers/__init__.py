@@ -134,7 +134,7 @@ def _strip_ext(key: str) -> str:
 
 def load_labels(paths: Iterable[str | Path], index: LabelIndex | None = None) -> LabelIndex:
     """Read label files into a :class:`LabelIndex` (raises :class:`MotionError` on bad files)."""
-    index = index or LabelIndex()
+    index = LabelIndex() if index is None else index
     for src in paths:
         p = Path(src)
         if not p.exists():
