@@ -27,7 +27,7 @@ from tensordict import TensorDict
 
 from uniphys_rl.kinematics import forward_kinematics, local_rot_from_dof, velocity_kinematics
 from uniphys_rl.motion import FRAME_KEYS, MotionLib, demo_motions, prepare
-from uniphys_rl.motion.library import _write_folder
+from uniphys_rl.motion.library import write_index
 
 
 def _time(fn, repeats=20, warmup=3, sync=None):
@@ -126,7 +126,8 @@ def bench_amass_scale(num_frames, device, n_queries):
             batch_size=[num_frames],
         )
         t = time.perf_counter()
-        mm = frames.memmap_like(Path(tmp) / "frames_src")
+        path.mkdir()
+        mm = frames.memmap_like(path / "frames")
         chunk = 200_000 // clip_len * clip_len
         tile = {k: v.repeat(chunk // clip_len, 1) for k, v in src.items()}
         for s in range(0, num_frames, chunk):
@@ -143,7 +144,7 @@ def bench_amass_scale(num_frames, device, n_queries):
             }
             for i in range(n_clips)
         ]
-        _write_folder(path, mm, clips, 30.0, base.skeleton)
+        write_index(path, clips, 30.0, base.skeleton, num_frames)
         t_write = time.perf_counter() - t
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         t = time.perf_counter()

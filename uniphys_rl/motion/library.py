@@ -362,6 +362,22 @@ def _collect(motions: Iterable[Motion], fps: float, skeleton: Skeleton | None, p
     return frames, clips
 
 
+def write_index(
+    folder: Path, clips: list[dict], fps: float, skeleton: Skeleton, num_frames: int
+) -> None:
+    """Write ``library.json`` beside an existing ``frames/`` memmap in ``folder``."""
+    info = {
+        "format": LIBRARY_FORMAT,
+        "version": LIBRARY_VERSION,
+        "skeleton": skeleton.name,
+        "fps": fps,
+        "num_frames": int(num_frames),
+        "frame_keys": {k: [w] for k, w in FRAME_KEYS.items()},
+        "clips": clips,
+    }
+    (folder / "library.json").write_text(json.dumps(info, indent=1))
+
+
 def _write_folder(
     path: Path, frames: TensorDict, clips: list[dict], fps: float, skeleton: Skeleton
 ):
@@ -369,16 +385,7 @@ def _write_folder(
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
     try:
         frames.memmap(tmp / "frames")
-        info = {
-            "format": LIBRARY_FORMAT,
-            "version": LIBRARY_VERSION,
-            "skeleton": skeleton.name,
-            "fps": fps,
-            "num_frames": int(frames.batch_size[0]),
-            "frame_keys": {k: [w] for k, w in FRAME_KEYS.items()},
-            "clips": clips,
-        }
-        (tmp / "library.json").write_text(json.dumps(info, indent=1))
+        write_index(tmp, clips, fps, skeleton, frames.batch_size[0])
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             path.rename(old)
