@@ -10,8 +10,9 @@ def test_readme_python_blocks_run():
     text = README.read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
     assert blocks, "README has no python block"
+    namespace = {"__name__": "readme"}  # the blocks build on each other, as a reader's session does
     for code in blocks:
-        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+        exec(compile(code, str(README), "exec"), namespace)
 
 
 def test_quick_start_has_two_commands():

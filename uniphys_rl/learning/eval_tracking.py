@@ -26,7 +26,7 @@ def evaluate_tracking(
     policy,
     lib: MotionLib,
     env_cfg: EnvCfg,
-    task_cfg: TrackingCfg = TrackingCfg(),
+    task_cfg: TrackingCfg | None = None,
     progress: bool = False,
 ) -> dict:
     """Run ``policy`` (a TensorDict module writing ``"action"``) on every clip of ``lib``.
@@ -35,7 +35,7 @@ def evaluate_tracking(
     ``accel_error_mm``, ``num_clips`` and ``clips`` (one entry per clip).
     """
     n_env = max(1, min(env_cfg.num_envs, lib.num_motions))
-    tcfg = replace(task_cfg, random_start=False, random_heading=False, termination_distance_m=None)
+    tcfg = replace(task_cfg or TrackingCfg(), random_start=False, random_heading=False, termination_distance_m=None)
     env = HumanoidEnv(
         TrackingTask(lib, tcfg), replace(env_cfg, num_envs=n_env, episode_length=10**9)
     )
