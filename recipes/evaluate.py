@@ -8,6 +8,17 @@ and overall: success (PHC: the mean body error never exceeds 0.5 m), global and 
 acceleration error (mm/frame²) and the failure time. A table on stdout, JSON to ``--json``
 (``success_rate``, ``mpjpe_global_mm``, ``mpjpe_local_mm``, ``accel_error_mm``, ``clips``).
 ``--videos K`` renders the K worst clips (highest MPJPE, failures first).
+
+    python recipes/evaluate.py --stage pulse --checkpoint CKPT [--teacher TRACKER|none]
+        [--motions LIB|demo] [--prior-episodes 64] [--prior-seconds 30] [--videos K] ...
+
+``--stage pulse``: (a) every clip tracked through the latent space (encoder mean -> decoder)
+with the tracker's metrics, next to the teacher's (``--teacher``, default: the one the latent
+model was distilled from; ``none`` skips it) on the same clips, and the ratios; (b) prior
+rollouts (z drawn from p(z | s) every step, free task, start at random library frames) until a
+fall or ``--prior-seconds``: mean and max time before the fall over ``--prior-episodes``.
+``--videos K`` renders K prior rollouts. JSON: ``latent``, ``teacher``, ``success_ratio``,
+``mpjpe_ratio``, ``prior``.
 """
 
 from __future__ import annotations
@@ -22,7 +33,7 @@ from uniphys_rl import config as config_lib
 from uniphys_rl.learning.checkpoint import CheckpointError
 from uniphys_rl.motion import MotionError
 
-STAGES = ("tracker",)
+STAGES = ("tracker", "pulse")
 
 
 def _tracker(args) -> dict:
@@ -48,6 +59,66 @@ def _tracker(args) -> dict:
         "checkpoint": str(args.checkpoint),
         "motions": args.motions or cfg.motions,
         **res,
+    }
+
+
+def _env_cfg(cfg_env, args):
+    return replace(
+        cfg_env,
+        num_envs=args.num_envs,
+        device=args.device,
+        backend=args.backend or ("warp" if args.device.startswith("cuda") else "mujoco"),
+        backend_kwargs={},
+    )
+
+
+def _pulse(args) -> dict:
+    from uniphys_rl.learning.eval_pulse import (
+        evaluate_latent_tracking,
+        evaluate_prior,
+        format_comparison,
+        record_prior_video,
+    )
+    from uniphys_rl.learning.ppo_tracker import load_motions, load_tracker
+    from uniphys_rl.learning.pulse import load_pulse
+    from uniphys_rl.learning.train_pulse import PulseTrainCfg
+
+    model, ckpt = load_pulse(args.checkpoint, device=args.device)
+    cfg = config_lib.from_dict(PulseTrainCfg, ckpt["config"], where=args.checkpoint)
+    teacher_path = args.teacher or cfg.teacher
+    teacher = None
+    if teacher_path.lower() != "none":
+        teacher, _ = load_tracker(teacher_path, device=args.device)
+    motions = args.motions or cfg.motions
+    lib = load_motions(motions, args.device)
+    env_cfg = _env_cfg(cfg.env, args)
+    res = evaluate_latent_tracking(model, lib, env_cfg, cfg.task, teacher, progress=True)
+    print(format_comparison(res))
+    prior = evaluate_prior(
+        model, env_cfg, args.prior_episodes, args.prior_seconds, lib=lib, progress=True
+    )
+    print(
+        f"prior rollouts: {prior['episodes']} episodes of up to {prior['max_seconds']:.0f} s; "
+        f"time before a fall mean {prior['mean_time_to_fall_s']:.2f} s, "
+        f"max {prior['max_time_to_fall_s']:.2f} s; fall rate {prior['fall_rate']:.2f}"
+    )
+    for i in range(args.videos):
+        path = record_prior_video(
+            model,
+            env_cfg,
+            Path(args.video_dir) / f"prior_{i:02d}.mp4",
+            seconds=args.prior_seconds,
+            lib=lib,
+            seed=i,
+        )
+        print(f"video: {path}")
+    return {
+        "stage": "pulse",
+        "checkpoint": str(args.checkpoint),
+        "teacher": None if teacher is None else str(teacher_path),
+        "motions": motions,
+        **res,
+        "prior": prior,
     }
 
 
@@ -95,6 +166,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num-envs", type=int, default=64, help="clips evaluated in parallel")
     ap.add_argument("--videos", type=int, default=0, help="render the K worst clips")
     ap.add_argument("--video-dir", default="runs/eval_videos")
+    ap.add_argument(
+        "--teacher", help="pulse: tracker checkpoint to compare with (default: the distilled one; none: skip)"
+    )
+    ap.add_argument("--prior-episodes", type=int, default=64, help="pulse: prior rollouts")
+    ap.add_argument(
+        "--prior-seconds", type=float, default=30.0, help="pulse: length of a prior rollout (s)"
+    )
     args = ap.parse_args(argv)
     if args.stage not in STAGES:
         print(
@@ -103,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     try:
-        res = _tracker(args)
+        res = _tracker(args) if args.stage == "tracker" else _pulse(args)
     except (config_lib.ConfigError, MotionError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

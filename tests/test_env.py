@@ -80,10 +80,13 @@ def test_partial_reset_only_touches_masked_envs(lib):
     td["action"] = torch.zeros(3, 69)
     td = env.step(td)["next"]
     before = env.state.qpos.clone()
+    ref_before = env.task.ref.clone()
     steps = env.step_count.clone()
     td["_reset"] = torch.tensor([[False], [True], [False]])
     env.reset(td)
     after = env.state.qpos
+    assert (env.task.ref[[0, 2]] == ref_before[[0, 2]]).all()
+    assert (env.state.body_pos[1] - env.task.ref["body_pos"][1]).norm(dim=-1).max() < 1e-4
     assert torch.equal(after[0], before[0]) and torch.equal(after[2], before[2])
     assert not torch.equal(after[1], before[1])
     assert env.step_count.tolist() == [steps[0].item(), 0, steps[2].item()]

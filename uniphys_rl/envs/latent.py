@@ -19,20 +19,24 @@ Example:
     >>> from uniphys_rl.tasks.free import FreeTask
     >>> model = PulseModel(PulseModelCfg.small())
     >>> env = make_latent_env(HumanoidEnv(FreeTask(), EnvCfg(num_envs=2)), model)
-    >>> env.action_spec.shape
+    >>> env.full_action_spec["z"].shape
     torch.Size([2, 32])
     >>> td = env.rollout(3, model.prior(sample=True))
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 
-from ..learning.pulse import PulseModel
 from .humanoid_env import HumanoidEnv
+
+if TYPE_CHECKING:  # envs do not depend on learning at run time: any model with this API works
+    from ..learning.pulse import PulseModel
 
 __all__ = ["LatentActionTransform", "make_latent_env"]
 
@@ -101,8 +105,9 @@ class LatentActionTransform(Transform):
         return observation_spec
 
 
-def make_latent_env(env: HumanoidEnv, model: PulseModel) -> TransformedEnv:
-    """``env`` with the latent action space of ``model`` (moved to the env's device).
+def make_latent_env(env: HumanoidEnv, model: PulseModel, z_key: str = "z") -> TransformedEnv:
+    """``env`` with the latent action space of ``model`` (moved to the env's device), acting
+    with ``z_key``.
 
     Raises:
         ValueError: ``model`` was made for another body (``model.skeleton_name``) or the env's
@@ -114,6 +119,6 @@ def make_latent_env(env: HumanoidEnv, model: PulseModel) -> TransformedEnv:
             f"the decoder was made for skeleton {model.skeleton_name!r}, the env simulates "
             f"{skel.name!r}"
         )
-    out = TransformedEnv(env, LatentActionTransform(model.to(env.device)))
-    out.action_spec  # noqa: B018 -- build the specs now: a mismatch fails here, not mid-rollout
+    out = TransformedEnv(env, LatentActionTransform(model.to(env.device), z_key=z_key))
+    _ = out.full_action_spec, out.full_observation_spec  # a mismatch fails here, not mid-rollout
     return out

@@ -105,7 +105,7 @@ class TrackingTask(Task):
         self.max_err = torch.zeros(n, device=device)
         self.pos_hist = torch.zeros(4, n, NUM_BODIES, 3, device=device)
         self.ref = self._query(self.time)
-        self.ref_next = self.ref
+        self.ref_next = self.ref.clone()  # written in place by partial resets: no aliasing
 
     # ------------------------------------------------------------------ spec
     def observation_shapes(self):
@@ -162,24 +162,28 @@ class TrackingTask(Task):
         self.motion_ids = torch.where(mask, ids, self.motion_ids)
         self.time = torch.where(mask, t0, self.time)
         self.heading = torch.where(mask, yaw, self.heading)
-        # place each new episode's start root above the world origin
-        start = self.lib.get_state(self.motion_ids, self.time, heading=self.heading).select(
-            *_STATE_KEYS
-        )
-        off = torch.zeros(n, 3, device=dev)
-        off[:, :2] = -start["qpos"][:, :2]
-        self.offset = torch.where(mask[:, None], off, self.offset)
-        start["body_pos"] = start["body_pos"] + self.offset[:, None]
-        start["qpos"] = torch.cat((start["qpos"][:, :3] + self.offset, start["qpos"][:, 3:]), -1)
         self.max_err = torch.where(mask, torch.zeros_like(self.max_err), self.max_err)
-        m = mask[:, None]
-        new_next = self._query(self.time + self.control_dt)
-        self.ref = start.apply(
-            lambda a, b: torch.where(m.view(-1, *[1] * (a.dim() - 1)), a, b), self.ref
-        )
-        self.ref_next = new_next.apply(
-            lambda a, b: torch.where(m.view(-1, *[1] * (a.dim() - 1)), a, b), self.ref_next
-        )
+        # rows to recompute: only the reset envs on the CPU; all of them (masked, no host sync)
+        # on an accelerator
+        rows = mask.nonzero().squeeze(-1) if dev.type == "cpu" else torch.arange(n, device=dev)
+        if rows.numel() == 0:
+            return self.ref["qpos"], self.ref["qvel"]
+        keep = mask[rows]
+        ids_r, t_r, yaw_r = self.motion_ids[rows], self.time[rows], self.heading[rows]
+        start = self.lib.get_state(ids_r, t_r, heading=yaw_r).select(*_STATE_KEYS)
+        # place each new episode's start root above the world origin
+        off = torch.zeros(rows.numel(), 3, device=dev)
+        off[:, :2] = -start["qpos"][:, :2]
+        start["body_pos"] = start["body_pos"] + off[:, None]
+        start["qpos"] = torch.cat((start["qpos"][:, :3] + off, start["qpos"][:, 3:]), -1)
+        nxt = self.lib.get_state(ids_r, t_r + self.control_dt, heading=yaw_r, offset=off)
+
+        def merge(new, old):
+            return torch.where(keep.view(-1, *[1] * (new.dim() - 1)), new, old)
+
+        self.offset[rows] = merge(off, self.offset[rows])
+        self.ref[rows] = start.apply(merge, self.ref[rows])
+        self.ref_next[rows] = nxt.select(*_STATE_KEYS).apply(merge, self.ref_next[rows])
         pos = self.ref["body_pos"]
         self.pos_hist = torch.where(
             mask[None, :, None, None], pos.expand(4, *pos.shape), self.pos_hist
