@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--videos", type=int, default=0, help="render the K worst clips")
     ap.add_argument("--video-dir", default="runs/eval_videos")
     ap.add_argument(
-        "--teacher", help="pulse: tracker checkpoint to compare with (default: the distilled one; none: skip)"
+        "--teacher",
+        help="pulse: tracker checkpoint to compare with (default: the distilled one; none: skip)",
     )
     ap.add_argument("--prior-episodes", type=int, default=64, help="pulse: prior rollouts")
     ap.add_argument(

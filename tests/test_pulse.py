@@ -171,7 +171,7 @@ def test_two_iterations_then_resume(tmp_path, teacher_ckpt):
     assert tr.iteration == 2 and tr.frames == 2 * 2 * 8
     for k in ("loss_action", "loss_kl", "loss_ar1", "beta", "episode_length", "fps"):
         assert k in stats and stats[k] == stats[k], k  # present and not NaN
-    assert stats["beta"] == pytest.approx(0.001 + (0.01 - 0.001) * 0)  # end of a 2-it anneal
+    assert stats["beta"] == pytest.approx(0.001)  # the last iteration of the anneal
     ckpt = load_checkpoint(tmp_path / "last.pt", "pulse")
     assert ckpt["iteration"] == 2 and (tmp_path / "config.yaml").is_file()
     assert ckpt["compat"]["z_dim"] == 32 and ckpt["compat"]["skeleton"] == "smpl_neutral"
@@ -195,13 +195,36 @@ def test_two_iterations_then_resume(tmp_path, teacher_ckpt):
     assert torch.allclose(a, b, atol=1e-2)
 
 
+def test_distillation_fits_the_teacher_on_a_fixed_batch(tmp_path, teacher_ckpt):
+    from uniphys_rl.learning.ppo_tracker import load_tracker
+
+    teacher, _ = load_tracker(teacher_ckpt)
+    torch.manual_seed(0)
+    torch.nn.init.normal_(teacher.actor_net.net[-1].weight, std=0.05)  # non-trivial labels
+    cfg = config_lib.from_dict(PulseTrainCfg, {}, [*TINY, f"out_dir={tmp_path}"])
+    tr = PulseTrainer(cfg, teacher=teacher)
+    data = next(iter(tr.collector))
+    assert data["teacher_action"].shape == data["action"].shape == (2, 8, 69)
+    before = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    first = tr._learn(data)
+    for part in ("encoder_net", "prior_net", "decoder_net"):  # gradients reach all three
+        k = f"{part}.net.0.weight" if part != "decoder_net" else "decoder_net.0.weight"
+        assert not torch.equal(before[k], tr.model.state_dict()[k]), part
+    for _ in range(40):
+        last = tr._learn(data)
+    tr.close()
+    assert last["loss_action"] < 0.2 * first["loss_action"]
+
+
 def test_bad_settings_fail_clearly(tmp_path, teacher_ckpt):
     cfg = config_lib.from_dict(
         PulseTrainCfg, {}, [*TINY, f"teacher={teacher_ckpt}", "act_with=greedy"]
     )
     with pytest.raises(config_lib.ConfigError, match="act_with"):
         PulseTrainer(cfg)
-    cfg = config_lib.from_dict(PulseTrainCfg, {}, [*TINY, f"teacher={teacher_ckpt}", "env.knee_scale=3.0"])
+    cfg = config_lib.from_dict(
+        PulseTrainCfg, {}, [*TINY, f"teacher={teacher_ckpt}", "env.knee_scale=3.0"]
+    )
     with pytest.raises(CheckpointError, match="knee_scale"):
         PulseTrainer(cfg)
     cfg = config_lib.from_dict(PulseTrainCfg, {}, [*TINY, f"teacher={tmp_path / 'none.pt'}"])
@@ -300,6 +323,21 @@ def test_eval_pulse_small(demo2, teacher_ckpt):
     prior = evaluate_prior(model, EnvCfg(num_envs=2), episodes=2, max_seconds=0.2, lib=demo2)
     assert prior["episodes"] == 2 and len(prior["times_s"]) == 2
     assert 0 < prior["mean_time_to_fall_s"] <= prior["max_time_to_fall_s"] <= 0.2 + 1e-6
+
+
+def test_prior_video(tmp_path, demo2):
+    from uniphys_rl.learning.eval_pulse import record_prior_video
+    from uniphys_rl.render import RenderCfg, gl_backend
+
+    try:
+        gl_backend()
+    except RuntimeError as e:
+        pytest.skip(f"no GL backend: {e}")
+    small = RenderCfg(width=96, height=64, shadow_size=256)
+    path = record_prior_video(
+        PulseModel(SMALL), EnvCfg(), tmp_path / "prior.mp4", 0.3, demo2, render_cfg=small
+    )
+    assert path.stat().st_size > 0
 
 
 def test_cli_train_and_evaluate(tmp_path, teacher_ckpt):

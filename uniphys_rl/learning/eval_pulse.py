@@ -67,9 +67,10 @@ def evaluate_latent_tracking(
     return out
 
 
-def _free_env(model, env_cfg: EnvCfg, num_envs: int, lib, free_cfg: FreeCfg):
+def _free_env(model, env_cfg: EnvCfg, num_envs: int, lib, free_cfg: FreeCfg | None):
     base = HumanoidEnv(
-        FreeTask(lib, free_cfg), replace(env_cfg, num_envs=num_envs, episode_length=10**9)
+        FreeTask(lib, free_cfg or FreeCfg()),
+        replace(env_cfg, num_envs=num_envs, episode_length=10**9),
     )
     return make_latent_env(base, model)
 
@@ -81,7 +82,7 @@ def evaluate_prior(
     episodes: int = 64,
     max_seconds: float = 30.0,
     lib: MotionLib | None = None,
-    free_cfg: FreeCfg = FreeCfg(),
+    free_cfg: FreeCfg | None = None,
     seed: int = 0,
     progress: bool = False,
 ) -> dict:
@@ -138,11 +139,16 @@ def record_prior_video(
     out: str | Path,
     seconds: float = 30.0,
     lib: MotionLib | None = None,
-    free_cfg: FreeCfg = FreeCfg(),
+    free_cfg: FreeCfg | None = None,
     seed: int = 0,
+    render_cfg=None,
 ) -> Path:
-    """An MP4 of one prior rollout (one CPU MuJoCo env; a fall resets the episode)."""
+    """An MP4 of one prior rollout (one CPU MuJoCo env; a fall resets the episode).
+
+    ``render_cfg``: a :class:`~uniphys_rl.render.RenderCfg` (default: its defaults).
+    """
     from ..envs.recording import record_env
+    from ..render import RenderCfg
 
     cfg = replace(env_cfg, device="cpu", backend="mujoco", backend_kwargs={})
     on_cpu = next(model.parameters()).device.type == "cpu"
@@ -151,7 +157,9 @@ def record_prior_video(
     env.set_seed(seed)
     torch.manual_seed(seed)
     steps = max(1, round(seconds / env.base_env.control_dt))
-    return record_env(env, model_cpu.prior(sample=True), out, steps=steps)
+    return record_env(
+        env, model_cpu.prior(sample=True), out, steps=steps, cfg=render_cfg or RenderCfg()
+    )
 
 
 def format_comparison(res: dict) -> str:

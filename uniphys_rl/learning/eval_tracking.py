@@ -35,7 +35,12 @@ def evaluate_tracking(
     ``accel_error_mm``, ``num_clips`` and ``clips`` (one entry per clip).
     """
     n_env = max(1, min(env_cfg.num_envs, lib.num_motions))
-    tcfg = replace(task_cfg or TrackingCfg(), random_start=False, random_heading=False, termination_distance_m=None)
+    tcfg = replace(
+        task_cfg or TrackingCfg(),
+        random_start=False,
+        random_heading=False,
+        termination_distance_m=None,
+    )
     env = HumanoidEnv(
         TrackingTask(lib, tcfg), replace(env_cfg, num_envs=n_env, episode_length=10**9)
     )

@@ -88,6 +88,7 @@ class TrackerTrainCfg:
     log_every: int = 1
     video_every: int = 0
     video_steps: int = 150
+    time_limit_s: float = 0.0  # stop (with a checkpoint) after this long; 0 = no limit
 
 
 def tracker_compat(skeleton_name: str | None = None) -> dict:
@@ -279,7 +280,7 @@ class TrackerTrainer:
         )
         stats: dict[str, float] = {}
         it = iter(self.collector)
-        t_last = time.perf_counter()
+        t_last = t_start = time.perf_counter()
         while self.iteration < end:
             data = next(it)
             self._update_clip_weights(data)
@@ -303,6 +304,9 @@ class TrackerTrainer:
             if self.cfg.video_every and self.iteration % self.cfg.video_every == 0:
                 self._video()
             bar.update(1)
+            if self.cfg.time_limit_s and time.perf_counter() - t_start > self.cfg.time_limit_s:
+                self.save()
+                break
         bar.close()
         (self.out / "summary.json").write_text(
             json.dumps({"iteration": self.iteration, **stats}, indent=1)

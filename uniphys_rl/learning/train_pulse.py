@@ -142,12 +142,12 @@ class PulseTrainer:
         self.env = HumanoidEnv(TrackingTask(self.lib, cfg.task), cfg.env)
         self.env.set_seed(cfg.seed)
         dev = self.device = self.env.device
-        tc = teacher.cfg
         m = cfg.model
-        if (tc.proprio_dim, tc.goal_dim, tc.action_dim) != (m.proprio_dim, m.goal_dim, m.action_dim):
+        have = (teacher.cfg.proprio_dim, teacher.cfg.goal_dim, teacher.cfg.action_dim)
+        if have != (m.proprio_dim, m.goal_dim, m.action_dim):
             raise CheckpointError(
-                f"teacher has (proprio, goal, action) = {(tc.proprio_dim, tc.goal_dim, tc.action_dim)}, "
-                f"the latent model {(m.proprio_dim, m.goal_dim, m.action_dim)}"
+                f"the teacher has (proprio, goal, action) dims {have}, the latent model "
+                f"{(m.proprio_dim, m.goal_dim, m.action_dim)}"
             )
         self.teacher = teacher.to(dev).eval().requires_grad_(False)
         self.model = PulseModel(m, skeleton_name=self.env.skeleton.name).to(dev)
@@ -273,7 +273,6 @@ class PulseTrainer:
         ends = vals["episode_ends"]
         vals["episode_length"] = done.numel() / ends if ends else float(done.shape[-1])
         vals["termination_rate"] = vals["terminations"] / max(ends, 1.0)
-        vals["beta"] = self.beta()
         return vals
 
     def train(self, iterations: int | None = None, progress: bool = True) -> dict[str, float]:

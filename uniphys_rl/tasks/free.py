@@ -122,7 +122,9 @@ class FreeTask(Task):
         return torch.zeros(self.num_envs, device=self.device), {}
 
     def terminated(self, state: SimState):
-        return fallen(state.body_pos, state.floor_contact, self.non_foot_ids, self.cfg.fall_height_m)
+        return fallen(
+            state.body_pos, state.floor_contact, self.non_foot_ids, self.cfg.fall_height_m
+        )
 
     def metrics(self, state: SimState):
         return {

@@ -37,7 +37,7 @@ import torch
 import warp as wp
 
 from ...character import HumanoidCfg, Skeleton
-from .base import PhysicsBackend, body_vel_from_cvel
+from .base import MAX_QVEL, PhysicsBackend, body_vel_from_cvel
 
 __all__ = ["WarpBackend"]
 
@@ -115,6 +115,7 @@ class WarpBackend(PhysicsBackend):
         use_graph: bool | None = None,
     ):
         super().__init__(num_envs, cfg, device, skeleton)
+        self._bad_input = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         if self.device.type == "cuda" and self.device.index is None:
             self._device = torch.device("cuda", torch.cuda.current_device())
         self._wp_device = wp.get_device(str(self.device))
@@ -249,6 +250,10 @@ class WarpBackend(PhysicsBackend):
         t["qvel_in"].copy_(qvel)
         self._launch(self._reset_graph, self._reset_fn)
         self._vel = None
+        # a non-finite reset state stays flagged until the next good reset of that env (Warp may
+        # renormalise a NaN quaternion into a finite one on the GPU, hiding it from the state)
+        bad_in = ~(torch.isfinite(qpos).all(-1) & (qvel.abs() <= MAX_QVEL).all(-1))
+        self._bad_input = torch.where(mask.to(bad_in.device), bad_in, self._bad_input)
 
     def set_targets(self, q_target: torch.Tensor) -> None:
         if q_target.shape != (self.num_envs, self.nu):
@@ -307,6 +312,9 @@ class WarpBackend(PhysicsBackend):
         flat = self._flat_contact.zero_()
         flat.scatter_add_(0, world * nb + body, valid.to(torch.int32))
         return (flat > 0).view(self.num_envs, nb)
+
+    def _diverged(self) -> torch.Tensor:
+        return self._bad_input
 
     def overflow(self) -> torch.Tensor:
         """``(num_envs,)`` bool: worlds whose contact or constraint buffers overflowed."""
