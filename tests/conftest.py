@@ -11,6 +11,11 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
+
+# Tiny tensors gain nothing from intra-op threads, and OpenMP threads spin-waiting beside MuJoCo's
+# worker threads on a 2-core machine slow some tests down by 40x (seen here).
+torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("UNIPHYS_SHARED_DATA", REPO.parent / "shared" / "data"))

@@ -8,6 +8,12 @@ planned token is at before and after each model call; tokens step by DDIM (eta =
 own level to their own next level, history tokens stay clean. Classifier-free guidance batches
 the conditional and the null call together; a loss-guidance hook may replace x0 before each step.
 
+Levels against the reference implementation (Diffusion Forcing's code, where ``-1`` is clean and
+``0 .. K-1`` are noisy): our level ``k`` has the ``alpha_bar`` of its level ``k - 1``, so our
+``stabilization_level = n`` tells the model what its ``stabilization_level = n`` does (label
+``n - 1`` there), and clean tokens are fed as ``sqrt(alpha_bar_n) x`` as there. Training here
+also draws the clean level (probability ``1 / K``), so ``n = 0`` is in-distribution too.
+
 Example:
     >>> import torch
     >>> from uniphys_rl.behavior import Diffusion, UniPhysModelCfg, UniPhysTransformer, schedules
@@ -112,6 +118,13 @@ class Diffusion(nn.Module):
         """``K``."""
         return self.cfg.num_levels
 
+    def _check_device(self, t: Tensor) -> None:
+        if t.device != self.alphas_bar.device:
+            raise ValueError(
+                f"tensors are on {t.device} but the Diffusion is on {self.alphas_bar.device}: "
+                "call diffusion.to(device)"
+            )
+
     # ----------------------------------------------------------------------------- forward process
 
     def sample_noise(
@@ -180,6 +193,7 @@ class Diffusion(nn.Module):
         Returns:
             The loss and its per-level breakdown.
         """
+        self._check_device(x0)
         b, t, d = x0.shape
         if k is None:
             k = self.sample_levels((b, t), device=x0.device, generator=generator)
@@ -256,6 +270,7 @@ class Diffusion(nn.Module):
         cond_mask: Tensor | None = None,
         guidance_scale: float = 1.0,
         stabilization_level: int = 0,
+        scale_stabilized: bool = True,
         x0_guidance: X0Guidance | None = None,
         x_init: Tensor | None = None,
         batch_size: int | None = None,
@@ -276,6 +291,9 @@ class Diffusion(nn.Module):
             guidance_scale: classifier-free guidance ``lambda_c`` (1: conditional only).
             stabilization_level: diffusion level ``n`` in ``[0, K)`` the model is *told* for clean
                 tokens (history and finished plan tokens), with no noise added to them.
+            scale_stabilized: feed those tokens as ``sqrt(alpha_bar_n) x`` (the mean of
+                ``x_n``, as the reference implementation does) rather than ``x``; they are
+                returned unchanged either way.
             x0_guidance: loss-guidance hook (:data:`X0Guidance`), called at every model call.
             x_init: ``(B, H, D)`` starting plan tokens (default: clipped noise).
             batch_size: ``B`` when neither ``history``, ``cond`` nor ``x_init`` gives it.
@@ -305,6 +323,7 @@ class Diffusion(nn.Module):
             )
         for given in (history, cond, x_init):
             if given is not None:
+                self._check_device(given)
                 batch_size = given.shape[0]
                 break
         if batch_size is None:
@@ -316,6 +335,8 @@ class Diffusion(nn.Module):
             )
         n = stabilization_level
         hist_label = torch.full((h,), n, dtype=torch.long, device=device)
+        scale = self.alphas_bar[n].sqrt() if n > 0 and scale_stabilized else None
+        hist_in = history if history is None or scale is None else history * scale.to(history.dtype)
 
         for m in range(sched.shape[0] - 1):
             changed = (levels_cpu[m] != levels_cpu[m + 1]).nonzero()
@@ -330,7 +351,10 @@ class Diffusion(nn.Module):
             with torch.set_grad_enabled(x0_guidance is not None):
                 if x0_guidance is not None:
                     plan = plan.detach().requires_grad_(True)
-                window = plan if history is None else torch.cat((history, plan), dim=1)
+                plan_in = plan
+                if scale is not None:
+                    plan_in = torch.where((k_cur == 0)[:, None], plan * scale.to(plan.dtype), plan)
+                window = plan_in if hist_in is None else torch.cat((hist_in, plan_in), dim=1)
                 x0 = self.predict_x0(
                     model, window, label, cond, cond_mask=cond_mask, guidance_scale=guidance_scale
                 )[:, h:]

@@ -4,7 +4,8 @@ A scheduling matrix ``M`` is a LongTensor ``(rows, H)`` of *sampling levels* in 
 the ``H`` planned tokens (the history is not in it: it stays clean). Row 0 is the start (every
 token at ``S``, pure noise, for a fresh plan), the last row is all 0 (clean), and each step from
 row ``m`` to row ``m + 1`` is one model call, so a matrix of ``rows`` rows costs ``rows - 1``
-calls. Within a column levels never increase. Sampling levels map to the diffusion levels
+calls (a row that changes nothing, as in a pyramid whose tokens lag by more than ``S``
+levels, ``u > S``, is skipped and costs nothing). Within a column levels never increase. Sampling levels map to the diffusion levels
 ``0 .. K-1`` by :func:`ddim_levels` (DDIM's evenly spaced subset; 0 is clean both ways).
 
 The four schedules (``S`` = 5 sampling levels in the paper):
@@ -124,7 +125,8 @@ def make_schedule(name: str, horizon: int, steps: int, uncertainty: float = 1.0)
 
 
 def num_calls(schedule: Tensor) -> int:
-    """Model calls a schedule costs: its rows minus one (rows that change nothing are free)."""
+    """Model calls a schedule costs: the rows that change some token (all but row 0, unless a
+    row repeats the one before it)."""
     changes = (schedule[1:] != schedule[:-1]).any(dim=1)
     return int(changes.sum())
 

@@ -69,6 +69,8 @@ class TrackingCfg:
         random_start: reference state initialisation at a uniform time in the clip (else t = 0).
         random_heading: rotate each episode's clip by a uniform yaw.
         contact_height_m: a reference foot lower than this is "in contact" (for floating).
+        power_free_steps: no power penalty in the first steps after a reset (as PHC): the PD
+            transient from the reference state to the first targets is not the policy's doing.
     """
 
     reward: TrackingRewardCfg = field(default_factory=TrackingRewardCfg)
@@ -77,6 +79,7 @@ class TrackingCfg:
     random_start: bool = True
     random_heading: bool = True
     contact_height_m: float = 0.03
+    power_free_steps: int = 3
 
 
 class TrackingTask(Task):
