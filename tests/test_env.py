@@ -162,3 +162,15 @@ def test_pd_hold_30s_does_not_drift(lib):
         env.sim.step()
     assert (env.state.body_pos[:, 0, 2] - z0).abs().max() < 0.05
     assert env.state.body_pos[:, 0, :2].abs().max() < 0.05
+
+
+def test_no_power_penalty_right_after_reset(lib):
+    env = _env(lib, n=2, termination_distance_m=None, success_threshold_m=100.0)
+    td = env.reset()
+    pens = []
+    for _ in range(5):
+        td["action"] = torch.zeros(2, 69)
+        td = env.step(td)["next"]
+        pens.append(td["reward_terms", "power_penalty"])
+    assert all((p == 0).all() for p in pens[:3])
+    assert (pens[4] < 0).all()

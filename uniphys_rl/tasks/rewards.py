@@ -26,7 +26,10 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TrackingRewardCfg:
-    """Weights ``w`` and kernel sharpness ``k`` of ``w * exp(-k * e)`` per term, and the power penalty."""
+    """Weights ``w`` and kernel sharpness ``k`` of ``w * exp(-k * e)`` per term, the power penalty,
+    and ``min_total``: the step reward is clamped from below (``None``: not clamped). With 0, being
+    alive is never worth less than terminating, so the penalty cannot teach the policy to fall
+    early (a first H100 run without it settled at 1.6-step episodes)."""
 
     w_pos: float = 0.5
     k_pos: float = 100.0
@@ -37,6 +40,7 @@ class TrackingRewardCfg:
     w_ang_vel: float = 0.1
     k_ang_vel: float = 0.1
     w_power: float = 0.0005
+    min_total: float | None = 0.0
 
 
 def tracking_reward_terms(

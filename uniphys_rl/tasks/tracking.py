@@ -230,10 +230,14 @@ class TrackingTask(Task):
             r["body_ang_vel"],
             self.cfg.reward,
         )
-        terms["power_penalty"] = -self.cfg.reward.w_power * power(
-            state.actuator_force, state.dof_vel
+        pen = -self.cfg.reward.w_power * power(state.actuator_force, state.dof_vel)
+        terms["power_penalty"] = torch.where(
+            state.step <= self.cfg.power_free_steps, torch.zeros_like(pen), pen
         )
-        return sum(terms.values()), terms
+        total = sum(terms.values())
+        if self.cfg.reward.min_total is not None:
+            total = total.clamp_min(self.cfg.reward.min_total)
+        return total, terms
 
     def _mean_err(self, state: SimState) -> torch.Tensor:
         return body_pos_error(state.body_pos, self.ref["body_pos"]).mean(-1)
