@@ -190,15 +190,9 @@ def load_motion(
         raise MotionError(p, "no such file")
     if p.stat().st_size == 0:
         raise MotionError(p, "empty file")
-    if (
-        ext == ".bvh"
-        and labels is not None
-        and not labels.cmu
-        and (p.parent / CMU_INDEX_NAME).is_file()
-    ):
-        load_labels([p.parent / CMU_INDEX_NAME], labels)
-    elif ext == ".bvh" and labels is None and (p.parent / CMU_INDEX_NAME).is_file():
-        labels = load_labels([p.parent / CMU_INDEX_NAME])
+    index_file = p.parent / CMU_INDEX_NAME  # a CMU index beside .bvh files labels them
+    if ext == ".bvh" and index_file.is_file() and (labels is None or not labels.cmu):
+        labels = load_labels([index_file], labels)
     try:
         motion = _loader(ext)(p, name=name)
     except MotionError:
