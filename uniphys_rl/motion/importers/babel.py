@@ -14,11 +14,11 @@ Example:
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path, PurePosixPath
 
 from ..clip import LabelSegment, MotionError
+from .jsonio import read_json
 
 __all__ = ["load_babel", "babel_labels_for", "amass_key"]
 
@@ -120,16 +120,7 @@ def load_babel(
     if seq_labels not in ("fallback", "always", "never"):
         raise ValueError(f"seq_labels must be fallback/always/never, got {seq_labels!r}")
     path = Path(path)
-    try:
-        raw = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise MotionError(path, f"cannot read: {err}") from None
-    if not raw.strip():
-        raise MotionError(path, "empty file")
-    try:
-        doc = json.loads(raw)
-    except json.JSONDecodeError as err:
-        raise MotionError(path, f"not valid JSON ({err.msg} at line {err.lineno})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict) or not doc:
         raise MotionError(path, "expected a JSON object of BABEL sequences keyed by id")
     field = f"{text}_label"

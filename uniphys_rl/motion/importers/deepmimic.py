@@ -22,7 +22,6 @@ normalised, as DeepMimic does. The box feet get virtual toes as the AMP humanoid
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import torch
 from ...rotations import axis_angle_to_quat, quat_conj, quat_mul, quat_normalize, slerp
 from ..clip import Motion, MotionError
 from .amass import clamp_labels
+from .jsonio import read_json
 from .poselib import add_virtual_toes, global_rotations
 
 __all__ = [
@@ -100,16 +100,7 @@ def read_deepmimic(path) -> dict:
         ``frames (T, 44)`` float64 tensor, ``loop`` (bool), ``durations (T,)``.
     """
     path = Path(path)
-    try:
-        raw = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise MotionError(path, f"cannot read: {err}") from None
-    if not raw.strip():
-        raise MotionError(path, "empty file")
-    try:
-        doc = json.loads(raw)
-    except json.JSONDecodeError as err:
-        raise MotionError(path, f"not valid JSON ({err.msg} at line {err.lineno})") from None
+    doc = read_json(path)
     if not isinstance(doc, dict) or "Frames" not in doc:
         raise MotionError(path, "expected a JSON object with `Frames` (a DeepMimic motion)")
     loop = doc.get("Loop", "none")
