@@ -12,70 +12,26 @@ weights) and its curves.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-from uniphys_rl import config as config_lib
-from uniphys_rl.learning.checkpoint import CheckpointError
 from uniphys_rl.learning.ppo_tracker import TrackerTrainCfg, TrackerTrainer
-from uniphys_rl.motion import MotionError
-
-DEFAULT_RECIPE = Path(__file__).with_name("tracker.yaml")
+from uniphys_rl.learning.run_cli import run_training
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    return run_training(
+        argv,
+        doc=__doc__,
+        cfg_cls=TrackerTrainCfg,
+        trainer_cls=TrackerTrainer,
+        default_recipe=Path(__file__).with_name("tracker.yaml"),
+        flags=None,
+        summary=lambda s: (
+            f"reward {s['reward']:.3f}, episode length {s['episode_length']:.0f}, "
+            f"success {s['success_rate']:.2f}, {s['fps']:,.0f} frames/s"
+        ),
     )
-    ap.add_argument(
-        "--recipe", default=str(DEFAULT_RECIPE), help="YAML recipe (overrides the defaults)"
-    )
-    ap.add_argument("--motions", help="motion library folder, or 'demo'")
-    ap.add_argument("--device", help="cpu / cuda (sets env.device)")
-    ap.add_argument("--backend", help="mujoco / warp (sets env.backend)")
-    ap.add_argument("--out", help="run folder (sets out_dir)")
-    ap.add_argument("--resume", help="checkpoint to continue from")
-    ap.add_argument("--iterations", type=int, help="total iterations (sets iterations)")
-    ap.add_argument("--no-tensorboard", action="store_true")
-    ap.add_argument("overrides", nargs="*", help="key.sub=value")
-    args = ap.parse_args(argv)
-    extra = [
-        f"{k}={v}"
-        for k, v in (
-            ("motions", args.motions),
-            ("env.device", args.device),
-            ("env.backend", args.backend),
-            ("out_dir", args.out),
-            ("iterations", args.iterations),
-        )
-        if v is not None
-    ]
-    try:
-        cfg = config_lib.load(TrackerTrainCfg, args.recipe, [*args.overrides, *extra])
-        logger = None
-        if not args.no_tensorboard:
-            from torchrl.record.loggers import TensorboardLogger
-
-            logger = TensorboardLogger(exp_name="tb", log_dir=cfg.out_dir)
-        trainer = TrackerTrainer(cfg, resume=args.resume, logger=logger)
-    except (config_lib.ConfigError, MotionError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
-        stats = trainer.train()
-    finally:
-        trainer.close()
-    print(
-        f"done: iteration {trainer.iteration}, frames {trainer.frames:,}; "
-        f"checkpoint {Path(cfg.out_dir) / 'last.pt'}"
-    )
-    if stats:
-        print(
-            f"last: reward {stats['reward']:.3f}, episode length {stats['episode_length']:.0f}, "
-            f"success {stats['success_rate']:.2f}, {stats['fps']:,.0f} frames/s"
-        )
-    return 0
 
 
 if __name__ == "__main__":

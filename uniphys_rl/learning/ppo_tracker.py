@@ -11,7 +11,6 @@ killed run resumes from the last one with ``resume``.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from ..motion import MotionLib, demo_motions
 from ..tasks import TrackingCfg, TrackingTask
 from ..tasks.observations import PROPRIO_DIM, goal_dim
 from .checkpoint import load_checkpoint, save_checkpoint
+from .run_cli import log_scalars, write_summary
 from .tracker import TrackerModel, TrackerModelCfg
 
 __all__ = [
@@ -308,16 +308,13 @@ class TrackerTrainer:
                 self.save()
                 break
         bar.close()
-        (self.out / "summary.json").write_text(
-            json.dumps({"iteration": self.iteration, **stats}, indent=1)
-        )
+        write_summary(self.out, self.iteration, stats)
         return stats
 
     def _log(self, stats: dict[str, float]) -> None:
         if self.logger is None:
             return
-        for k, v in stats.items():
-            self.logger.log_scalar(k, v, step=self.frames)
+        log_scalars(self.logger, stats, self.frames)
         w = self.lib.weights
         self.logger.log_scalar(
             "clip_weights/max_over_mean", float(w.max() / w.mean()), step=self.frames

@@ -22,7 +22,6 @@ logged scalars.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +40,7 @@ from ..tasks import TrackingCfg, TrackingTask
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .ppo_tracker import load_motions, load_tracker
 from .pulse import PulseModel, PulseModelCfg, ar1_smoothness, gaussian_kl, pulse_compat
+from .run_cli import log_scalars, write_summary
 from .tracker import OBS_KEYS, TrackerModel
 
 __all__ = ["PulseLossCfg", "PulseTrainCfg", "PulseTrainer", "teacher_module"]
@@ -310,16 +310,11 @@ class PulseTrainer:
                 self.save()
             bar.update(1)
         bar.close()
-        (self.out / "summary.json").write_text(
-            json.dumps({"iteration": self.iteration, **stats}, indent=1)
-        )
+        write_summary(self.out, self.iteration, stats)
         return stats
 
     def _log(self, stats: dict[str, float]) -> None:
-        if self.logger is None:
-            return
-        for k, v in stats.items():
-            self.logger.log_scalar(k, v, step=self.frames)
+        log_scalars(self.logger, stats, self.frames)
 
     def close(self) -> None:
         self.collector.shutdown()
