@@ -168,14 +168,11 @@ class HumanoidEnv(EnvBase):
                 "terminated": zeros.clone(),
                 "truncated": zeros.clone(),
                 "nonfinite": torch.zeros(n, dtype=torch.bool, device=self.device),
-                "metrics": self._zero_metrics(),
+                "metrics": self.observation_spec["metrics"].zero(),
                 "reward_terms": self.observation_spec["reward_terms"].zero(),
             }
         )
         return td
-
-    def _zero_metrics(self) -> TensorDictBase:
-        return self.observation_spec["metrics"].zero()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict["action"].clamp(-1.0, 1.0)

@@ -20,7 +20,6 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm import tqdm
@@ -259,7 +258,8 @@ class TrackerTrainer:
         }
         for k in nx["reward_terms"].keys():
             out[f"reward/{k}"] = nx["reward_terms", k].mean()
-        vals = {k: float(v) for k, v in out.items()}  # one host sync per iteration
+        # one host sync per iteration
+        vals = dict(zip(out, torch.stack([v.float() for v in out.values()]).tolist(), strict=True))
         ends = max(vals["episode_ends"], 1.0)
         vals["episode_length"] = (
             done.numel() / ends if vals["episode_ends"] else float(done.shape[-1])
@@ -336,8 +336,3 @@ class TrackerTrainer:
         close = getattr(self.env.sim, "close", None)
         if close:
             close()
-
-
-def deterministic():
-    """Context: the policy's mean action."""
-    return set_exploration_type(ExplorationType.DETERMINISTIC)

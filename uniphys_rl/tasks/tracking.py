@@ -199,37 +199,22 @@ class TrackingTask(Task):
         self.ref_next = self._query(self.time + self.control_dt)
 
     # ------------------------------------------------------------------ terms
+    @staticmethod
+    def _sim_and_ref(state: SimState, ref: TensorDict) -> tuple[torch.Tensor, ...]:
+        """Simulated then reference body pos / rot / lin vel / ang vel, as the terms take them."""
+        keys = ("body_pos", "body_rot", "body_lin_vel", "body_ang_vel")
+        return tuple(getattr(state, k) for k in keys) + tuple(ref[k] for k in keys)
+
     def observe(self, state: SimState):
-        r = self.ref_next
         return {
             "proprio": proprioception(
                 state.body_pos, state.body_rot, state.body_lin_vel, state.body_ang_vel
             ),
-            "goal": tracking_goal(
-                state.body_pos,
-                state.body_rot,
-                state.body_lin_vel,
-                state.body_ang_vel,
-                r["body_pos"],
-                r["body_rot"],
-                r["body_lin_vel"],
-                r["body_ang_vel"],
-            ),
+            "goal": tracking_goal(*self._sim_and_ref(state, self.ref_next)),
         }
 
     def reward(self, state: SimState):
-        r = self.ref
-        terms = tracking_reward_terms(
-            state.body_pos,
-            state.body_rot,
-            state.body_lin_vel,
-            state.body_ang_vel,
-            r["body_pos"],
-            r["body_rot"],
-            r["body_lin_vel"],
-            r["body_ang_vel"],
-            self.cfg.reward,
-        )
+        terms = tracking_reward_terms(*self._sim_and_ref(state, self.ref), self.cfg.reward)
         pen = -self.cfg.reward.w_power * power(state.actuator_force, state.dof_vel)
         terms["power_penalty"] = torch.where(
             state.step <= self.cfg.power_free_steps, torch.zeros_like(pen), pen
