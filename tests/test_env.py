@@ -174,3 +174,17 @@ def test_no_power_penalty_right_after_reset(lib):
         pens.append(td["reward_terms", "power_penalty"])
     assert all((p == 0).all() for p in pens[:3])
     assert (pens[4] < 0).all()
+
+
+def test_sim_state_observation_matches_the_simulator():
+    from uniphys_rl.envs.humanoid_env import SIM_STATE_SHAPES
+    from uniphys_rl.tasks.free import FreeTask
+
+    env = HumanoidEnv(FreeTask(), EnvCfg(num_envs=2, observe_sim_state=True))
+    check_env_specs(env)
+    td = env.rollout(3, break_when_any_done=False)
+    assert set(td["next", "sim"].keys()) == set(SIM_STATE_SHAPES)
+    last = td[:, -1]["next", "sim"]
+    torch.testing.assert_close(last["body_pos"], env.state.body_pos.float())
+    torch.testing.assert_close(last["qpos"], env.state.qpos.float())
+    assert "sim" not in HumanoidEnv(FreeTask(), EnvCfg(num_envs=2)).observation_spec.keys()

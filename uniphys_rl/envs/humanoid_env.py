@@ -9,6 +9,10 @@ Keys (batch ``[num_envs]``):
 * ``"reward_terms"``: the task's reward terms ``(N,)`` each; ``"metrics"``: the task's metrics;
 * ``"nonfinite" (N,)`` bool: the physics of this env diverged during the step (the env is
   terminated and reset, its observations zeroed); ``env.num_nonfinite`` counts them.
+* with ``EnvCfg(observe_sim_state=True)``: ``"sim"``, the world-frame simulator state after the
+  reset / step (float32): ``"qpos" (N, 76)``, ``"qvel" (N, 75)``, ``"body_pos" (N, 24, 3)``,
+  ``"body_rot" (N, 24, 4)`` (wxyz), ``"body_lin_vel" (N, 24, 3)``, ``"body_ang_vel" (N, 24, 3)``
+  (:data:`SIM_STATE_SHAPES`): what dataset collection records and the behaviour controller reads.
 
 Example:
     >>> from uniphys_rl.envs import EnvCfg, HumanoidEnv
@@ -33,7 +37,17 @@ from ..character import KNEE_BODIES, NUM_DOFS, HumanoidCfg, Skeleton, default_sk
 from ..sim.backends import PhysicsBackend, make_backend
 from ..tasks.base import SimState, Task
 
-__all__ = ["EnvCfg", "HumanoidEnv", "pd_action_map"]
+__all__ = ["EnvCfg", "HumanoidEnv", "pd_action_map", "SIM_STATE_SHAPES"]
+
+SIM_STATE_SHAPES: dict[str, tuple[int, ...]] = {
+    "qpos": (76,),
+    "qvel": (75,),
+    "body_pos": (24, 3),
+    "body_rot": (24, 4),
+    "body_lin_vel": (24, 3),
+    "body_ang_vel": (24, 3),
+}
+"""Per-env shapes of the ``"sim"`` observation (``EnvCfg.observe_sim_state``)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +62,7 @@ class EnvCfg:
         humanoid: simulation settings of the character.
         knee_scale: PD action scale of knee flexion (rad per unit action); pi for all other hinges.
         backend_kwargs: options for the backend (``num_threads``; ``nconmax``, ``njmax``...).
+        observe_sim_state: also write the world-frame simulator state under ``"sim"``.
     """
 
     num_envs: int = 2
@@ -57,6 +72,7 @@ class EnvCfg:
     humanoid: HumanoidCfg = field(default_factory=HumanoidCfg)
     knee_scale: float = 5.0
     backend_kwargs: dict = field(default_factory=dict)
+    observe_sim_state: bool = False
 
 
 def pd_action_map(
@@ -117,6 +133,15 @@ class HumanoidEnv(EnvBase):
             device=self.device,
         )
         obs["nonfinite"] = Unbounded(shape=n, dtype=torch.bool, device=self.device)
+        if self.cfg.observe_sim_state:
+            obs["sim"] = Composite(
+                {
+                    k: Unbounded(shape=(*n, *s), device=self.device)
+                    for k, s in SIM_STATE_SHAPES.items()
+                },
+                shape=n,
+                device=self.device,
+            )
         self.observation_spec = Composite(obs, shape=n, device=self.device)
         self.action_spec = Bounded(-1.0, 1.0, shape=(*n, NUM_DOFS), device=self.device)
         self.reward_spec = Unbounded(shape=(*n, 1), device=self.device)
@@ -140,6 +165,17 @@ class HumanoidEnv(EnvBase):
             step=self.step_count,
         )
 
+    def _sim_obs(self, state: SimState, bad: torch.Tensor | None = None) -> dict[str, TensorDict]:
+        if not self.cfg.observe_sim_state:
+            return {}
+        vals = {k: getattr(state, k).to(torch.float32) for k in SIM_STATE_SHAPES}
+        if bad is not None:  # a diverged env reports zeros, as its other observations
+            vals = {
+                k: torch.where(bad.view(-1, *[1] * (v.dim() - 1)), torch.zeros_like(v), v)
+                for k, v in vals.items()
+            }
+        return {"sim": TensorDict(vals, batch_size=self.batch_size, device=self.device)}
+
     @property
     def state(self) -> SimState:
         """The current simulation state (world frame) of all envs."""
@@ -160,6 +196,7 @@ class HumanoidEnv(EnvBase):
         self.step_count = torch.where(mask, torch.zeros_like(self.step_count), self.step_count)
         state = self._state()
         out = self.task.observe(state)
+        out.update(self._sim_obs(state))
         zeros = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
         td = TensorDict(out, batch_size=self.batch_size, device=self.device)
         td.update(
@@ -197,6 +234,7 @@ class HumanoidEnv(EnvBase):
         reward = torch.where(bad, torch.zeros_like(reward), reward)
         terms = {k: torch.where(bad, torch.zeros_like(v), v) for k, v in terms.items()}
         self._nonfinite_count += bad.sum()
+        obs.update(self._sim_obs(state, bad))
         td = TensorDict(obs, batch_size=self.batch_size, device=self.device)
         td.update(
             {
