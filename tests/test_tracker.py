@@ -7,11 +7,18 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from uniphys_rl import config as config_lib
 from uniphys_rl.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from uniphys_rl.learning.normalizer import RunningNorm
-from uniphys_rl.learning.ppo_tracker import TrackerTrainCfg, TrackerTrainer, load_tracker
+from uniphys_rl.learning.ppo_tracker import (
+    TrackerTrainCfg,
+    TrackerTrainer,
+    export_tracker,
+    load_tracker,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
@@ -72,6 +79,16 @@ def test_two_iterations_then_resume(tmp_path):
     assert load_checkpoint(tmp_path / "last.pt", "tracker")["iteration"] == 3
     model, _ = load_tracker(tmp_path / "last.pt")
     assert not model.training
+    # the shipped form: actor + normaliser only, fp16; same actions to fp16 precision
+    small = export_tracker(tmp_path / "last.pt", tmp_path / "small.pt")
+    assert small.stat().st_size < 0.6 * (tmp_path / "last.pt").stat().st_size
+    model16, ck16 = load_tracker(small)
+    assert ck16["actor_only"] and "optim" not in ck16
+    td = TensorDict({"proprio": torch.randn(4, 358), "goal": torch.randn(4, 576)}, [4])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a32 = model.actor()(td.clone())["action"]
+        a16 = model16.actor()(td.clone())["action"]
+    torch.testing.assert_close(a16, a32, atol=2e-3, rtol=0)
 
 
 def test_cli_train_and_evaluate(tmp_path):

@@ -30,8 +30,8 @@ from ..envs import EnvCfg, HumanoidEnv
 from ..motion import MotionLib, demo_motions
 from ..tasks import TrackingCfg, TrackingTask
 from ..tasks.observations import PROPRIO_DIM, goal_dim
-from .checkpoint import load_checkpoint, save_checkpoint
-from .run_cli import log_scalars, write_summary
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .run_cli import append_metrics, log_scalars, write_summary
 from .tracker import TrackerModel, TrackerModelCfg
 
 __all__ = [
@@ -41,7 +41,10 @@ __all__ = [
     "TrackerTrainer",
     "tracker_compat",
     "load_tracker",
+    "export_tracker",
 ]
+
+_CRITIC_PREFIXES = ("critic_net.", "value_norm.")
 
 
 @dataclass(frozen=True)
@@ -113,8 +116,39 @@ def load_tracker(path: str | Path, device: str | torch.device = "cpu") -> tuple[
     ckpt = load_checkpoint(path, "tracker", tracker_compat())
     cfg = config_lib.from_dict(TrackerTrainCfg, ckpt["config"], where=str(path))
     model = TrackerModel(cfg.model)
-    model.load_state_dict(float_state_dict(ckpt["model"]))
+    sd = float_state_dict(ckpt["model"])
+    try:
+        missing, unexpected = model.load_state_dict(sd, strict=False)
+    except RuntimeError as e:  # shapes: another network size than its config says
+        raise CheckpointError(f"{path}: weights do not fit its config ({e})") from None
+    missing = [
+        k for k in missing if not (ckpt.get("actor_only") and k.startswith(_CRITIC_PREFIXES))
+    ]
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{path}: weights do not match the tracker network "
+            f"(missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     return model.to(device).eval(), ckpt
+
+
+def export_tracker(src: str | Path, dst: str | Path, half: bool = True) -> Path:
+    """Write the inference part of a tracker checkpoint: the actor and its observation
+    normaliser (no critic, no optimiser), fp16 if ``half``; :func:`load_tracker` reads it."""
+    from .checkpoint import half_state_dict
+
+    ckpt = load_checkpoint(src, "tracker", tracker_compat())
+    sd = {k: v for k, v in ckpt["model"].items() if not k.startswith(_CRITIC_PREFIXES)}
+    keep = ("compat", "config", "iteration", "frames", "clip_names", "clip_weights")
+    return save_checkpoint(
+        dst,
+        {
+            "kind": "tracker",
+            **{k: ckpt[k] for k in keep if k in ckpt},
+            "actor_only": True,
+            "model": half_state_dict(sd) if half else sd,
+        },
+    )
 
 
 class TrackerTrainer:
@@ -312,6 +346,7 @@ class TrackerTrainer:
         return stats
 
     def _log(self, stats: dict[str, float]) -> None:
+        append_metrics(self.out, {"iteration": self.iteration, **stats})
         if self.logger is None:
             return
         log_scalars(self.logger, stats, self.frames)

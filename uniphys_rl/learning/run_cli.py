@@ -18,7 +18,7 @@ from .. import config as config_lib
 from ..motion import MotionError
 from .checkpoint import CheckpointError
 
-__all__ = ["run_training", "log_scalars", "write_summary"]
+__all__ = ["run_training", "log_scalars", "append_metrics", "write_summary"]
 
 # flags every training recipe has, as shortcuts for config keys
 COMMON_FLAGS: dict[str, tuple[str, str]] = {
@@ -91,6 +91,14 @@ def log_scalars(logger, stats: dict[str, float], step: int) -> None:
         return
     for k, v in stats.items():
         logger.log_scalar(k, v, step=step)
+
+
+def append_metrics(out: Path, stats: dict[str, float]) -> None:
+    """One JSON line of ``stats`` appended to ``out/metrics.jsonl``: the run's curves as plain
+    text next to TensorBoard's (what a resumed run appends to, what a benchmark table reads)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "metrics.jsonl", "a") as f:
+        f.write(json.dumps({k: round(float(v), 6) for k, v in stats.items()}) + "\n")
 
 
 def write_summary(out: Path, iteration: int, stats: dict[str, float]) -> None:

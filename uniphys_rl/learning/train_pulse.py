@@ -40,7 +40,7 @@ from ..tasks import TrackingCfg, TrackingTask
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .ppo_tracker import load_motions, load_tracker
 from .pulse import PulseModel, PulseModelCfg, ar1_smoothness, gaussian_kl, pulse_compat
-from .run_cli import log_scalars, write_summary
+from .run_cli import append_metrics, log_scalars, write_summary
 from .tracker import OBS_KEYS, TrackerModel
 
 __all__ = ["PulseLossCfg", "PulseTrainCfg", "PulseTrainer", "teacher_module"]
@@ -87,6 +87,7 @@ class PulseTrainCfg:
     out_dir: str = "runs/pulse"
     checkpoint_every: int = 50
     log_every: int = 1
+    time_limit_s: float = 0.0  # stop (with a checkpoint) after this long; 0 = no limit
 
 
 class _TeacherMean(nn.Module):
@@ -286,6 +287,7 @@ class PulseTrainer:
         stats: dict[str, float] = {}
         it = iter(self.collector)
         t_last, f_last = time.perf_counter(), self.frames
+        t_start = t_last
         while self.iteration < end:
             data = next(it)
             beta = self.beta()
@@ -309,12 +311,16 @@ class PulseTrainer:
             if self.iteration % self.cfg.checkpoint_every == 0 or self.iteration == end:
                 self.save()
             bar.update(1)
+            if self.cfg.time_limit_s and time.perf_counter() - t_start > self.cfg.time_limit_s:
+                self.save()
+                break
         bar.close()
         write_summary(self.out, self.iteration, stats)
         return stats
 
     def _log(self, stats: dict[str, float]) -> None:
         log_scalars(self.logger, stats, self.frames)
+        append_metrics(self.out, {"iteration": self.iteration, **stats})
 
     def close(self) -> None:
         self.collector.shutdown()

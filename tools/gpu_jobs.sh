@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The GPU jobs that produce the shipped checkpoints, one device call each (<= 10 min), resumable:
+# state lives in /tmp/jobs on the warm machine; what is shipped or measured goes to $OUT.
+#
+#   bash tools/gpu_jobs.sh install K N        # copy wheel part .gpuK; at K == N install them
+#   bash tools/gpu_jobs.sh tracker SECS NAME...  # train trackers concurrently, then evaluate
+#        NAME: all   = every real clip (.gpulib/real_lib), evaluated on it (the shipped tracker)
+#              split = .gpulib/train_lib (CMU subjects 07, 08, 09 held out), evaluated on both
+#   bash tools/gpu_jobs.sh pulse SECS         # distil the 'all' tracker, then evaluate
+set -uo pipefail
+export PYTHONPATH=/tmp/site:. WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+J=${JOBS:-/tmp/jobs}; DEV=${DEV:-cuda}   # DEV=cpu EXTRA_T=... EXTRA_P=... JOBS=...: a CPU dry run
+quiet() { tr '\r' '\n' | grep -v "^Module\|it/s\]$\|s/it\]$" ; }
+
+case "$1" in
+install)
+    mkdir -p /tmp/gpuw && cp ".gpu$2"/* /tmp/gpuw/
+    if [ "$2" = "$3" ]; then bash /tmp/gpuw/install.sh > "$OUT/install.log" 2>&1; tail -3 "$OUT/install.log"
+        python -c "import torch, warp, mujoco_warp, torchrl; print(torch.cuda.get_device_name(), warp.__version__)"
+    fi ;;
+tracker)
+    SECS=$2; shift 2; N=$#; ENVS=$(( 8192 / N )); mkdir -p "$J"
+    nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
+    for NAME in "$@"; do
+        LIB=.gpulib/real_lib; [ "$NAME" = split ] && LIB=.gpulib/train_lib
+        R=""; [ -f "$J/$NAME/last.pt" ] && R="--resume $J/$NAME/last.pt"
+        python recipes/train_tracker.py --recipe recipes/tracker_gpu.yaml --motions "$LIB" --out "$J/$NAME" \
+            $R --no-tensorboard time_limit_s="$SECS" env.num_envs=$ENVS ppo.minibatch_size=16384 \
+            log_every=10 ${EXTRA_T:-} > "$J/$NAME.log" 2>&1 &
+    done
+    wait
+    for NAME in "$@"; do
+        echo "== $NAME"; quiet < "$J/$NAME.log" | tail -4
+        cp "$J/$NAME/summary.json" "$OUT/tracker_${NAME}_summary.json"; cp "$J/$NAME/metrics.jsonl" "$OUT/tracker_${NAME}_metrics.jsonl"
+        python -c "from uniphys_rl.learning.ppo_tracker import export_tracker as e; e('$J/$NAME/last.pt', '$OUT/tracker_$NAME.pt')"
+        LIBS="real_lib"; [ "$NAME" = split ] && LIBS="train_lib heldout_lib"
+        for L in $LIBS; do
+            python recipes/evaluate.py --stage tracker --checkpoint "$J/$NAME/last.pt" --motions .gpulib/$L \
+                --device $DEV --num-envs 64 --json "$OUT/eval_tracker_${NAME}_$L.json" 2>&1 | quiet | tail -3
+        done
+    done ;;
+pulse)
+    SECS=$2; R=""; [ -f "$J/pulse/last.pt" ] && R="--resume $J/pulse/last.pt"
+    python recipes/train_pulse.py --recipe recipes/pulse_gpu.yaml --teacher "$J/all/last.pt" \
+        --motions .gpulib/real_lib --out "$J/pulse" $R --no-tensorboard time_limit_s="$SECS" \
+        log_every=10 ${EXTRA_P:-} 2>&1 | quiet | tail -6
+    cp "$J/pulse/summary.json" "$OUT/pulse_summary.json"; cp "$J/pulse/metrics.jsonl" "$OUT/pulse_metrics.jsonl"
+    python -c "from uniphys_rl.learning.pulse import export_pulse as e; e('$J/pulse/last.pt', '$OUT/pulse.pt')"
+    python recipes/evaluate.py --stage pulse --checkpoint "$J/pulse/last.pt" --teacher "$J/all/last.pt" \
+        --motions .gpulib/real_lib --device $DEV --num-envs 64 --prior-episodes 64 --prior-seconds 30 \
+        --videos 1 --video-dir "$OUT" --json "$OUT/eval_pulse.json" 2>&1 | quiet | tail -8 ;;
+*) echo "unknown job $1"; exit 2 ;;
+esac
+# at most 8 files come back from $OUT: the small ones travel as one archive
+cd "$OUT" && ls *.json *.jsonl *.txt *.log >/dev/null 2>&1 && tar czf "results_$1.tgz" *.json *.jsonl *.txt *.log 2>/dev/null \
+    && rm -f *.json *.jsonl *.txt *.log; ls -la "$OUT"
