@@ -53,5 +53,6 @@ pulse)
 *) echo "unknown job $1"; exit 2 ;;
 esac
 # at most 8 files come back from $OUT: the small ones travel as one archive
-cd "$OUT" && ls *.json *.jsonl *.txt *.log >/dev/null 2>&1 && tar czf "results_$1.tgz" *.json *.jsonl *.txt *.log 2>/dev/null \
-    && rm -f *.json *.jsonl *.txt *.log; ls -la "$OUT"
+cd "$OUT" && shopt -s nullglob && SMALL=(*.json *.jsonl *.txt *.log)
+[ ${#SMALL[@]} -gt 0 ] && tar czf "results_$1.tgz" "${SMALL[@]}" && rm -f "${SMALL[@]}"
+ls -la "$OUT"
