@@ -8,6 +8,7 @@
 #              split = .gpulib/train_lib (CMU subjects 07, 08, 09 held out), evaluated on both
 #   bash tools/gpu_jobs.sh pulse SECS         # distil the 'all' tracker, then evaluate
 set -uo pipefail
+JOB=$1
 export PYTHONPATH=/tmp/site:. WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 J=${JOBS:-/tmp/jobs}; DEV=${DEV:-cuda}   # DEV=cpu EXTRA_T=... EXTRA_P=... JOBS=...: a CPU dry run
@@ -54,5 +55,5 @@ pulse)
 esac
 # at most 8 files come back from $OUT: the small ones travel as one archive
 cd "$OUT" && shopt -s nullglob && SMALL=(*.json *.jsonl *.txt *.log)
-[ ${#SMALL[@]} -gt 0 ] && tar czf "results_$1.tgz" "${SMALL[@]}" && rm -f "${SMALL[@]}"
+[ ${#SMALL[@]} -gt 0 ] && tar czf "results_$JOB.tgz" "${SMALL[@]}" && rm -f "${SMALL[@]}"
 ls -la "$OUT"
