@@ -9,7 +9,7 @@
 #   bash tools/gpu_jobs.sh pulse SECS         # distil the 'all' tracker, then evaluate
 set -uo pipefail
 JOB=$1
-export PYTHONPATH=/tmp/site:. WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+export PYTHONPATH=/tmp/site:. WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 J=${JOBS:-/tmp/jobs}; DEV=${DEV:-cuda}   # DEV=cpu EXTRA_T=... EXTRA_P=... JOBS=...: a CPU dry run
 quiet() { tr '\r' '\n' | grep -v "^Module\|it/s\]$\|s/it\]$" ; }
@@ -50,7 +50,7 @@ pulse)
     python -c "from uniphys_rl.learning.pulse import export_pulse as e; e('$J/pulse/last.pt', '$OUT/pulse.pt')"
     python recipes/evaluate.py --stage pulse --checkpoint "$J/pulse/last.pt" --teacher "$J/all/last.pt" \
         --motions .gpulib/real_lib --device $DEV --num-envs 64 --prior-episodes 64 --prior-seconds 30 \
-        --videos 1 --video-dir "$OUT" --json "$OUT/eval_pulse.json" 2>&1 | quiet | tail -8 ;;
+        --json "$OUT/eval_pulse.json" 2>&1 | quiet | tail -8 ;;
 *) echo "unknown job $1"; exit 2 ;;
 esac
 # at most 8 files come back from $OUT: the small ones travel as one archive
