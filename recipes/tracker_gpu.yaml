@@ -15,3 +15,9 @@ model:
 iterations: 5000
 checkpoint_every: 25
 out_dir: runs/tracker_gpu
+task:
+  reward:
+    # PHC's 0.0005 made the power penalty -1.4 per step against +0.3 of the position term in
+    # the first 15 M frames (the step reward then sits at its clamp, 0, and teaches nothing):
+    # off for the short budget of the shipped run (docs: BENCHMARKS.md, tracker)
+    w_power: 0.0

@@ -659,3 +659,13 @@ def test_deepmimic_knee_and_elbow_hinges(tmp_path):
     assert float(torch.rad2deg(torch.acos(cos(upper, forearm, dim=0)))) == pytest.approx(
         57.3, abs=1
     )
+
+
+def test_deepmimic_label_from_file_name():
+    from uniphys_rl.motion.importers.deepmimic import label_from_stem
+
+    assert label_from_stem("humanoid3d_spinkick") == "spin kick"
+    assert label_from_stem("humanoid3d_getup_facedown") == "get up face down"
+    assert label_from_stem("humanoid3d_dance_b") == "dance"
+    assert label_from_stem("0walk_forward") == "walk forward"
+    assert label_from_stem("turn_left1") == "turn left"

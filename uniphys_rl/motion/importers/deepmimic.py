@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from ...rotations import axis_angle_to_quat, quat_conj, quat_mul, quat_normalize, slerp
-from ..clip import Motion, MotionError
+from ..clip import LabelSegment, Motion, MotionError
 from .amass import clamp_labels
 from .jsonio import read_json
 from .poselib import add_virtual_toes, global_rotations
@@ -207,12 +207,29 @@ def deepmimic_source(path):
     return add_virtual_toes(src, DEEPMIMIC_TOES), dm["loop"]
 
 
+_WORDS = {"spinkick": "spin kick", "getup": "get up", "facedown": "face down", "faceup": "face up"}
+
+
+def label_from_stem(stem: str) -> str:
+    """A text label from a DeepMimic file name: prefix and digits dropped, words split.
+
+    >>> label_from_stem("humanoid3d_getup_facedown"), label_from_stem("turn_right1")
+    ('get up face down', 'turn right')
+    """
+    words = stem.removeprefix("humanoid3d_").strip("0123456789").replace("-", "_").split("_")
+    words = [_WORDS.get(w, w) for w in words if w and not (len(w) == 1 and w.isalpha())]
+    return " ".join(words) or stem
+
+
 def load_deepmimic(path, labels=None, name: str | None = None) -> Motion:
     """Read a DeepMimic humanoid3d motion and retarget it onto our body.
 
     Args:
         path: the ``.txt`` (JSON) motion file.
-        labels: optional :class:`LabelSegment` list, clipped to the clip.
+        labels: optional :class:`LabelSegment` list, clipped to the clip; by default one label
+            over the whole clip from the file name (:func:`label_from_stem`: ``humanoid3d_
+            spinkick`` is "spin kick", ``walker/turn_right1`` is "turn right"), as the
+            DeepMimic clips come with no text of their own.
         name: clip name (default ``"deepmimic/<stem without humanoid3d_>"``).
 
     Returns:
@@ -229,6 +246,8 @@ def load_deepmimic(path, labels=None, name: str | None = None) -> Motion:
     src, loop = deepmimic_source(path)
     T, fps = src.num_frames, src.fps
     stem = path.stem.removeprefix("humanoid3d_")
+    if labels is None:
+        labels = [LabelSegment(0.0, (T - 1) / fps, label_from_stem(path.stem))]
     motion = retarget(
         src,
         DEEPMIMIC_JOINT_MAP,
