@@ -43,12 +43,14 @@ tracker)
     done ;;
 pulse)
     SECS=$2; R=""; [ -f "$J/pulse/last.pt" ] && R="--resume $J/pulse/last.pt"
-    python recipes/train_pulse.py --recipe recipes/pulse_gpu.yaml --teacher "$J/all/last.pt" \
+    T="$J/all/last.pt"; [ -f "$T" ] || T=.gpulib/tracker_all.pt   # a fresh machine: the carried one
+    python -c "import torch, mujoco_warp" 2>/dev/null || { echo "wheels not installed"; exit 3; }
+    python recipes/train_pulse.py --recipe recipes/pulse_gpu.yaml --teacher "$T" \
         --motions .gpulib/real_lib --out "$J/pulse" $R --no-tensorboard time_limit_s="$SECS" \
         log_every=10 ${EXTRA_P:-} 2>&1 | quiet | tail -6
     cp "$J/pulse/summary.json" "$OUT/pulse_summary.json"; cp "$J/pulse/metrics.jsonl" "$OUT/pulse_metrics.jsonl"
     python -c "from uniphys_rl.learning.pulse import export_pulse as e; e('$J/pulse/last.pt', '$OUT/pulse.pt')"
-    python recipes/evaluate.py --stage pulse --checkpoint "$J/pulse/last.pt" --teacher "$J/all/last.pt" \
+    python recipes/evaluate.py --stage pulse --checkpoint "$J/pulse/last.pt" --teacher "$T" \
         --motions .gpulib/real_lib --device $DEV --num-envs 64 --prior-episodes 64 --prior-seconds 30 \
         --json "$OUT/eval_pulse.json" 2>&1 | quiet | tail -8 ;;
 *) echo "unknown job $1"; exit 2 ;;

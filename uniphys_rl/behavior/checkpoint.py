@@ -18,8 +18,9 @@ text_encoder     the name of the text encoder the text embeddings came from
 normalizer       ``{"mean", "std"}`` (``(token_dim,)`` fp32): de-normalises the model's tokens
 weights          the inference weights (the EMA of a training run), fp32 or fp16
 step, samples    optimiser steps and training clips seen when written
-train            only in a training checkpoint: raw weights, EMA state, optimiser, scheduler,
-                 data position and RNG states (see :mod:`uniphys_rl.behavior.train`)
+train            only in a training checkpoint: raw weights, the EMA's update count (its
+                 weights are ``weights``), optimiser, scheduler, data position and RNG states
+                 (see :mod:`uniphys_rl.behavior.train`)
 ================ ===========================================================================
 
 :func:`export_uniphys` keeps everything but ``train`` (fp16 weights by default: the small default
@@ -124,7 +125,9 @@ class UniPhysBundle:
             "diffusion_cfg": config_lib.to_dict(self.diffusion.cfg),
             "config": dict(self.config),
             "text_encoder": self.text_encoder,
-            "normalizer": {k: v.detach().cpu().float() for k, v in self.normalizer.state_dict().items()},
+            "normalizer": {
+                k: v.detach().cpu().float() for k, v in self.normalizer.state_dict().items()
+            },
             "weights": _half(weights) if half else weights,
             "step": step,
             "samples": samples,
