@@ -19,6 +19,17 @@ rollouts (z drawn from p(z | s) every step, free task, start at random library f
 fall or ``--prior-seconds``: mean and max time before the fall over ``--prior-episodes``.
 ``--videos K`` renders K prior rollouts. JSON: ``latent``, ``teacher``, ``success_ratio``,
 ``mpjpe_ratio``, ``prior``.
+
+    python recipes/evaluate.py --stage controller --suite paper|quick --json OUT
+        [--checkpoint UNIPHYS] [--pulse PULSE] [--device cuda --backend warp] [--num-envs 64]
+
+``--stage controller``: the guided controller as the paper reports it
+(``uniphys_rl.control.evaluation``): robustness (mean / max episode length of 3000 over 150
+unconditional episodes, per schedule with and without stabilisation), goal success walk-near /
+walk-far / jog, velocity error after 120-step transitions, obstacle success over 50 episodes,
+floating (mm) and jerk for each, text control, and FPS at batch 1; tables on stdout, the same
+numbers and their formulas in the JSON. ``--suite quick`` runs every part with tiny episode
+counts (CPU, CI). Checkpoints default to the shipped ones.
 """
 
 from __future__ import annotations
@@ -33,7 +44,7 @@ from uniphys_rl import config as config_lib
 from uniphys_rl.learning.checkpoint import CheckpointError
 from uniphys_rl.motion import MotionError
 
-STAGES = ("tracker", "pulse")
+STAGES = ("tracker", "pulse", "controller")
 
 
 def _tracker(args) -> dict:
@@ -122,6 +133,38 @@ def _pulse(args) -> dict:
     }
 
 
+def _controller(args) -> dict:
+    from dataclasses import replace as _replace
+
+    from uniphys_rl.control.evaluation import (
+        ControllerEvalCfg,
+        evaluate_controller,
+        format_tables,
+    )
+    from uniphys_rl.control.play import PlayCfg, load_models
+
+    suite = ControllerEvalCfg.suite(args.suite)
+    if args.num_envs is not None:
+        suite = _replace(suite, num_envs=args.num_envs)
+    base = PlayCfg(
+        device=args.device,
+        backend=args.backend or ("warp" if args.device.startswith("cuda") else "mujoco"),
+        uniphys=args.checkpoint or "shipped",
+        pulse=args.pulse or "shipped",
+        progress=True,
+    )
+    models = load_models(base)
+    res = evaluate_controller(suite, models, base)
+    print(format_tables(res))
+    return {
+        "stage": "controller",
+        "suite_name": args.suite,
+        "checkpoint": base.uniphys,
+        "pulse": base.pulse,
+        **res,
+    }
+
+
 def _worst_videos(model, lib, cfg, res, args) -> None:
     from uniphys_rl.envs import HumanoidEnv
     from uniphys_rl.envs.recording import record_env
@@ -156,14 +199,19 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--stage", required=True, help=f"one of {', '.join(STAGES)}")
-    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument(
+        "--checkpoint",
+        help="the stage's checkpoint (controller: the behaviour model; default shipped)",
+    )
     ap.add_argument(
         "--motions", help="motion library folder or 'demo' (default: the training motions)"
     )
     ap.add_argument("--json", help="write the results here")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--backend", help="mujoco / warp (default: warp on cuda, else mujoco)")
-    ap.add_argument("--num-envs", type=int, default=64, help="clips evaluated in parallel")
+    ap.add_argument(
+        "--num-envs", type=int, help="envs in parallel (default 64; controller: the suite's)"
+    )
     ap.add_argument("--videos", type=int, default=0, help="render the K worst clips")
     ap.add_argument("--video-dir", default="runs/eval_videos")
     ap.add_argument(
@@ -174,16 +222,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--prior-seconds", type=float, default=30.0, help="pulse: length of a prior rollout (s)"
     )
+    ap.add_argument("--suite", default="paper", help="controller: paper or quick")
+    ap.add_argument("--pulse", help="controller: latent model checkpoint (default: shipped)")
     args = ap.parse_args(argv)
+    if args.num_envs is None and args.stage != "controller":
+        args.num_envs = 64
     if args.stage not in STAGES:
         print(
             f"error: unknown stage {args.stage!r}; choose one of {', '.join(STAGES)}",
             file=sys.stderr,
         )
         return 2
+    if args.stage != "controller" and not args.checkpoint:
+        print(f"error: --stage {args.stage} needs --checkpoint", file=sys.stderr)
+        return 2
+    run = {"tracker": _tracker, "pulse": _pulse, "controller": _controller}[args.stage]
     try:
-        res = _tracker(args) if args.stage == "tracker" else _pulse(args)
-    except (config_lib.ConfigError, MotionError, CheckpointError) as e:
+        res = run(args)
+    except (
+        config_lib.ConfigError,
+        MotionError,
+        CheckpointError,
+        ValueError,
+        FileNotFoundError,
+    ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:

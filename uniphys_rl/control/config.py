@@ -92,6 +92,8 @@ class ControllerCfg:
         kv_cache: run the clean history and finished tokens once per plan (keys/values cached
             across denoising steps) and only the tokens after them; equal to the plain path to
             float rounding.
+        cuda_graph: on CUDA, replay each plan without loss guidance as one captured CUDA graph
+            (needs ``kv_cache``; ignored on the CPU).
         guidance: loss guidance.
     """
 
@@ -106,6 +108,7 @@ class ControllerCfg:
     warmup: str = "prior"
     warmup_steps: int = 4
     kv_cache: bool = True
+    cuda_graph: bool = True
     guidance: GuidanceCfg = field(default_factory=GuidanceCfg)
 
     def __post_init__(self) -> None:
@@ -114,9 +117,7 @@ class ControllerCfg:
         if self.horizon < 1:
             raise ValueError(f"horizon H must be >= 1, got {self.horizon}")
         if not 1 <= self.execute <= self.horizon:
-            raise ValueError(
-                f"execute T_a must be in [1, H = {self.horizon}], got {self.execute}"
-            )
+            raise ValueError(f"execute T_a must be in [1, H = {self.horizon}], got {self.execute}")
         if self.schedule not in _SCHEDULE_NAMES:
             raise ValueError(
                 f"unknown schedule {self.schedule!r}; known: {', '.join(_SCHEDULE_NAMES)}"

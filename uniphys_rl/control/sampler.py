@@ -32,6 +32,7 @@ Example:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import torch
@@ -62,6 +63,20 @@ def _plain_model(model: nn.Module) -> UniPhysTransformer | None:
     return model
 
 
+class _DropCond(nn.Module):
+    """``model`` with the text of samples ``drop (B,)`` replaced by the null embedding, also in
+    the doubled batch of classifier-free guidance (for the plain path)."""
+
+    def __init__(self, model: nn.Module, drop: Tensor) -> None:
+        super().__init__()
+        self.inner, self.drop, self.cfg = model, drop, _cfg_of(model)
+
+    def forward(self, x, k, cond=None, *, cond_mask=None, drop_cond=None):
+        drop = self.drop if x.shape[0] == self.drop.shape[0] else self.drop.repeat(2)
+        drop = drop if drop_cond is None else drop | drop_cond
+        return self.inner(x, k, cond, cond_mask=cond_mask, drop_cond=drop)
+
+
 class PlanSampler:
     """Denoise ``H`` planned tokens after a clean history, one schedule row per model call.
 
@@ -74,6 +89,9 @@ class PlanSampler:
         scale_stabilized: feed clean tokens as ``sqrt(alpha_bar_n) x`` (as
             :meth:`Diffusion.sample` and the reference implementation do).
         kv_cache: use the cache; ``False`` runs :meth:`Diffusion.sample` itself (the plain path).
+        cuda_graph: on CUDA and without loss guidance, capture each (schedule, batch shape)'s
+            whole plan once as a CUDA graph and replay it: one launch per plan instead of
+            hundreds of kernels per model call (the batch-1 bottleneck). Needs ``kv_cache``.
     """
 
     def __init__(
@@ -86,6 +104,7 @@ class PlanSampler:
         guidance_scale: float = 1.0,
         scale_stabilized: bool = True,
         kv_cache: bool = True,
+        cuda_graph: bool = False,
     ) -> None:
         if not 0 <= stabilization_level < diffusion.num_levels:
             raise ValueError(
@@ -100,7 +119,10 @@ class PlanSampler:
         self.scale_stabilized = scale_stabilized
         self.net = _plain_model(model)
         self.kv_cache = kv_cache and self.net is not None
+        self.cuda_graph = cuda_graph and self.kv_cache
         self.cfg = _cfg_of(model)
+        self._level_cache: dict = {}
+        self._graphs: dict = {}
 
     # ------------------------------------------------------------------------------ transformer
     def _embed(self, x: Tensor, label: Tensor, offset: int) -> Tensor:
@@ -128,7 +150,9 @@ class PlanSampler:
             return self.net.text_memory(None, b)[0]
         if not cfg:
             return self.net.text_memory(cond, b, drop_cond=drop_cond)[0]
-        keep = torch.zeros(b, dtype=torch.bool, device=cond.device) if drop_cond is None else drop_cond
+        keep = (
+            torch.zeros(b, dtype=torch.bool, device=cond.device) if drop_cond is None else drop_cond
+        )
         drop = torch.cat((keep, torch.ones_like(keep)))
         return self.net.text_memory(torch.cat((cond, cond)), 2 * b, drop_cond=drop)[0]
 
@@ -160,10 +184,9 @@ class PlanSampler:
             ``(B, H, D)`` clean plan tokens.
         """
         if not self.kv_cache:
-            if drop_cond is not None:
-                raise ValueError("drop_cond needs the cached path (kv_cache=True)")
+            model = self.model if drop_cond is None else _DropCond(self.model, drop_cond)
             return self.diffusion.sample(
-                self.model, schedule, self.steps, history=history, cond=cond,
+                model, schedule, self.steps, history=history, cond=cond,
                 guidance_scale=self.guidance_scale, stabilization_level=self.n,
                 scale_stabilized=self.scale_stabilized, x0_guidance=guide, x_init=x_init,
                 generator=generator,
@@ -179,16 +202,85 @@ class PlanSampler:
             )
         if d != self.cfg.token_dim:
             raise ValueError(f"history tokens have {d} numbers, the model {self.cfg.token_dim}")
+        if x_init is None:
+            x_init = self.diffusion.sample_noise(
+                (b, horizon, d), device=history.device, generator=generator
+            )
+        if self.cuda_graph and guide is None and history.is_cuda:
+            return self._replay(sched, history, cond, drop_cond, x_init)
+        return self._sample(sched, history, cond, drop_cond, guide, x_init)
+
+    def _levels(self, sched: Tensor, device: torch.device) -> tuple[Tensor, Tensor, list[int]]:
+        """Diffusion levels of a schedule on the CPU and on ``device``, and per row the number
+        of leading plan tokens that are clean (their inputs are final): cached per schedule."""
+        key = (tuple(sched.shape), tuple(sched.flatten().tolist()), str(device))
+        if key not in self._level_cache:
+            cpu = to_diffusion_levels(sched, self.steps, self.diffusion.num_levels)
+            frozen = torch.cumprod((cpu == 0).long(), dim=1).sum(dim=1).tolist()
+            self._level_cache[key] = (cpu, cpu.to(device), frozen)
+        return self._level_cache[key]
+
+    def _replay(self, sched, history, cond, drop_cond, x_init) -> Tensor:
+        """The plan of :meth:`_sample` as one CUDA graph per (schedule, shapes): one launch."""
+        key = (
+            tuple(sched.flatten().tolist()), tuple(sched.shape), tuple(history.shape),
+            None if cond is None else tuple(cond.shape), drop_cond is None, str(history.device),
+        )  # fmt: skip
+        entry = self._graphs.get(key)
+        if entry is None:
+            try:
+                entry = self._capture(key, sched, history, cond, drop_cond, x_init)
+            except RuntimeError as e:  # a kernel that cannot be captured here: stay eager
+                warnings.warn(f"CUDA graph capture failed, sampling eagerly: {e}", stacklevel=3)
+                self.cuda_graph = False
+                return self._sample(sched, history, cond, drop_cond, None, x_init)
+        graph, static, out = entry
+        for name, value in (("history", history), ("cond", cond), ("drop_cond", drop_cond),
+                            ("x_init", x_init)):  # fmt: skip
+            if value is not None:
+                static[name].copy_(value)
+        graph.replay()
+        return out.clone()
+
+    def _capture(self, key, sched, history, cond, drop_cond, x_init):
+        """Warm up and capture the plan of these shapes; the entry ``(graph, inputs, output)``."""
+        dev = history.device
+        self._levels(sched, dev)  # no host-to-device copy inside the capture
+        static = {
+            "history": history.clone(),
+            "cond": None if cond is None else cond.clone(),
+            "drop_cond": None if drop_cond is None else drop_cond.clone(),
+            "x_init": x_init.clone(),
+        }
+        with torch.no_grad():
+            side = torch.cuda.Stream(device=dev)
+            side.wait_stream(torch.cuda.current_stream(dev))
+            with torch.cuda.stream(side):
+                for _ in range(2):  # warm-up: lazy inits and kernel choices before the capture
+                    self._sample(sched, guide=None, **static)
+            torch.cuda.current_stream(dev).wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                out = self._sample(sched, guide=None, **static)
+        self._graphs[key] = (graph, static, out)
+        return self._graphs[key]
+
+    def _sample(
+        self,
+        sched: Tensor,
+        history: Tensor,
+        cond: Tensor | None,
+        drop_cond: Tensor | None,
+        guide: GuideFn | None,
+        x_init: Tensor,
+    ) -> Tensor:
+        """The cached sampling loop (arguments checked by :meth:`sample`)."""
+        b, h, d = history.shape
+        horizon = sched.shape[1]
         dev = history.device
         dif = self.diffusion
-        levels_cpu = to_diffusion_levels(sched, self.steps, dif.num_levels)
-        levels = levels_cpu.to(dev)
-        clean_cpu = levels_cpu == 0
-        # plan tokens clean at row m and preceded only by clean ones: their inputs are final
-        frozen = torch.cumprod(clean_cpu.long(), dim=1).sum(dim=1).tolist()
+        levels_cpu, levels, frozen = self._levels(sched, dev)
         x = x_init
-        if x is None:
-            x = dif.sample_noise((b, horizon, d), device=dev, generator=generator)
         n = self.n
         scale = dif.alphas_bar[n].sqrt().to(x.dtype) if n > 0 and self.scale_stabilized else None
         use_cfg = cond is not None and self.guidance_scale != 1.0
@@ -215,7 +307,11 @@ class PlanSampler:
                 if scale is not None:
                     inp = torch.where((k_cur == 0)[:, None], part * scale, part)
                 if cache is None:
-                    inp, label, offset = torch.cat((hist_in, inp), 1), torch.cat((hist_label, label)), 0
+                    inp, label, offset = (
+                        torch.cat((hist_in, inp), 1),
+                        torch.cat((hist_label, label)),
+                        0,
+                    )
                 else:
                     offset = cached
                 if use_cfg:

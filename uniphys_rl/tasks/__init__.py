@@ -2,9 +2,12 @@
 small task classes that compose them for :class:`~uniphys_rl.envs.HumanoidEnv`."""
 
 from .base import SimState, Task
+from .goal import GoalCfg, GoalTask
 from .observations import PROPRIO_DIM, goal_dim, proprioception, tracking_goal
+from .obstacle import ObstacleCfg, ObstacleTask
 from .rewards import TrackingRewardCfg
 from .tracking import TrackingCfg, TrackingTask
+from .velocity import VelocityCfg, VelocityTask
 
 __all__ = [
     "SimState",
@@ -16,4 +19,10 @@ __all__ = [
     "TrackingRewardCfg",
     "TrackingCfg",
     "TrackingTask",
+    "GoalCfg",
+    "GoalTask",
+    "VelocityCfg",
+    "VelocityTask",
+    "ObstacleCfg",
+    "ObstacleTask",
 ]
