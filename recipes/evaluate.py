@@ -35,13 +35,13 @@ counts (CPU, CI). Checkpoints default to the shipped ones.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 from uniphys_rl import config as config_lib
 from uniphys_rl.learning.checkpoint import CheckpointError
+from uniphys_rl.learning.run_cli import write_json
 from uniphys_rl.motion import MotionError
 
 STAGES = ("tracker", "pulse", "controller")
@@ -248,10 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     ) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=1))
-        print(f"wrote {args.json}")
+    write_json(args.json, res)
     return 0
 
 

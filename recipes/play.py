@@ -23,7 +23,6 @@ checkpoint that does not match the env, a missing checkpoint).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import yaml
 
 from uniphys_rl import config as config_lib
 from uniphys_rl.control.config import TASKS
+from uniphys_rl.learning.run_cli import write_json
 
 DEFAULT_RECIPE = Path(__file__).with_name("play.yaml")
 
@@ -167,10 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     print(summary_line(res))
     if "video" in res:
         print(f"video: {res['video']}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=1))
-        print(f"wrote {args.json}")
+    write_json(args.json, res)
     return 0
 
 

@@ -74,3 +74,30 @@ def smooth_motion(name: str = "smooth", frames: int = 90, fps: float = 30.0, see
         source="synthetic",
         labels=[LabelSegment(0.0, (frames - 1) / fps, "walk")],
     )
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module's tests, restored after (``run_play`` sets its own count;
+    use with ``pytestmark = pytest.mark.usefixtures("one_thread")``)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def export_small_pulse(folder: Path) -> Path:
+    """A small untrained PULSE model (seed 0), exported like a trained one (fp16).
+
+    Writes ``folder/last.pt`` (a ``"pulse"`` training checkpoint) and returns ``folder/pulse.pt``.
+    """
+    from uniphys_rl import config as config_lib
+    from uniphys_rl.learning.checkpoint import save_checkpoint
+    from uniphys_rl.learning.pulse import PulseModel, PulseModelCfg, export_pulse
+
+    torch.manual_seed(0)
+    cfg = PulseModelCfg.small()
+    m = PulseModel(cfg)
+    run = {"kind": "pulse", "compat": m.compat, "config": {}, "model_cfg": config_lib.to_dict(cfg)}
+    save_checkpoint(folder / "last.pt", {**run, "model": m.state_dict(), "iteration": 0})
+    return export_pulse(folder / "last.pt", folder / "pulse.pt")

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import export_small_pulse
 
 from collectors import CollectCfg, DistributedCfg, MakeEnv, ScheduledTrackingTask, collect
 from collectors.schedule import plan_slots
 from uniphys_rl import config as config_lib
 from uniphys_rl.dataset import DatasetError, DatasetReader, frame_schema
 from uniphys_rl.envs import EnvCfg, HumanoidEnv
-from uniphys_rl.learning.checkpoint import save_checkpoint
-from uniphys_rl.learning.pulse import PulseModel, PulseModelCfg, export_pulse, load_pulse
+from uniphys_rl.learning.pulse import load_pulse
 from uniphys_rl.motion import MotionLib, demo_motion
 from uniphys_rl.tasks.observations import proprioception, tracking_goal
 
@@ -44,13 +44,7 @@ def lib_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory) -> Path:
     """A small untrained PULSE model, exported like a trained one (fp16)."""
-    torch.manual_seed(0)
-    cfg = PulseModelCfg.small()
-    m = PulseModel(cfg)
-    d = tmp_path_factory.mktemp("pulse")
-    run = {"kind": "pulse", "compat": m.compat, "config": {}, "model_cfg": config_lib.to_dict(cfg)}
-    save_checkpoint(d / "last.pt", {**run, "model": m.state_dict(), "iteration": 0})
-    return export_pulse(d / "last.pt", d / "pulse.pt")
+    return export_small_pulse(tmp_path_factory.mktemp("pulse"))
 
 
 def _cfg(lib_dir, ckpt, out, **kw) -> CollectCfg:

@@ -31,13 +31,7 @@ from uniphys_rl.motion import MotionLib, demo_motion
 from uniphys_rl.rotations import heading_angle, quat_from_yaw, quat_to_sixd
 from uniphys_rl.tasks import GoalCfg, GoalTask, ObstacleCfg, ObstacleTask, VelocityCfg, VelocityTask
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def env_of(task, n=3, episode_length=50):

@@ -41,12 +41,7 @@ D, K = 398, 50
 TOL = 1e-4  # the cached path against Diffusion.sample: float rounding of reordered matmuls
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny(depth: int = 2, seed: int = 0) -> UniPhysTransformer:

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import export_small_pulse
 from tensordict.memmap import MemoryMappedTensor
 from torch.utils.data import DataLoader
 
 from collectors import CollectCfg, collect
 from collectors.schedule import tracking_cfg
-from uniphys_rl import config as config_lib
 from uniphys_rl.behavior.text import TextEncoderUnavailableError, make_text_encoder
 from uniphys_rl.behavior_state import WINDOW_KEYS, canonical_state, window_frame
 from uniphys_rl.dataset import (
@@ -36,8 +36,7 @@ from uniphys_rl.dataset import (
 )
 from uniphys_rl.envs import EnvCfg, HumanoidEnv
 from uniphys_rl.envs.latent import make_latent_env
-from uniphys_rl.learning.checkpoint import save_checkpoint
-from uniphys_rl.learning.pulse import PulseModel, PulseModelCfg, export_pulse, load_pulse
+from uniphys_rl.learning.pulse import load_pulse
 from uniphys_rl.motion import LabelSegment, MotionLib, demo_motion
 from uniphys_rl.tasks import TrackingTask
 
@@ -56,13 +55,7 @@ def _motions():
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    cfg = PulseModelCfg.small()
-    m = PulseModel(cfg)
-    d = tmp_path_factory.mktemp("pulse")
-    run = {"kind": "pulse", "compat": m.compat, "config": {}, "model_cfg": config_lib.to_dict(cfg)}
-    save_checkpoint(d / "last.pt", {**run, "model": m.state_dict()})
-    return export_pulse(d / "last.pt", d / "pulse.pt")
+    return export_small_pulse(tmp_path_factory.mktemp("pulse"))
 
 
 @pytest.fixture(scope="module")

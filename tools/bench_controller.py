@@ -24,12 +24,10 @@ The network is the shipped default size (``--model small``: 6 x 256) or the pape
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import torch
 
@@ -40,6 +38,7 @@ from uniphys_rl.control.config import GuidanceCfg, task_preset
 from uniphys_rl.control.costs import GoalCost
 from uniphys_rl.control.guidance import LossGuidance
 from uniphys_rl.control.sampler import PlanSampler
+from uniphys_rl.learning.run_cli import write_json
 
 SETTINGS = {
     "full_sequence": ("text", "full_sequence"),
@@ -226,10 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "planner": bench_planner(args, device, model, dif, norm),
         "loop": bench_loop(args, device) if args.loop_batches else [],
     }
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=1))
-        print(f"wrote {args.json}")
+    write_json(args.json, res)
     return 0
 
 

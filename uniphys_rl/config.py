@@ -21,6 +21,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import types
 import typing
 from pathlib import Path
@@ -28,7 +29,15 @@ from typing import Any, TypeVar
 
 import yaml
 
-__all__ = ["ConfigError", "from_dict", "load", "to_dict", "save_yaml", "parse_override"]
+__all__ = [
+    "ConfigError",
+    "from_dict",
+    "load",
+    "to_dict",
+    "save_yaml",
+    "parse_override",
+    "import_object",
+]
 
 T = TypeVar("T")
 
@@ -193,3 +202,23 @@ def save_yaml(cfg: Any, path: str | Path) -> Path:
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     return p
+
+
+def import_object(spec: str, key: str) -> Any:
+    """The object a ``"package.module:name"`` config value names.
+
+    Raises:
+        ConfigError: ``spec`` is malformed, the module does not import or lacks ``name``
+            (the message names the config ``key``).
+    """
+    mod_name, sep, attr = spec.partition(":")
+    if not sep or not mod_name or not attr:
+        raise ConfigError(f"{key} = {spec!r}: expected 'package.module:name'")
+    try:
+        module = importlib.import_module(mod_name)
+    except ImportError as e:
+        raise ConfigError(f"{key} = {spec!r}: cannot import {mod_name} ({e})") from None
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise ConfigError(f"{key} = {spec!r}: {mod_name} has no {attr}") from None

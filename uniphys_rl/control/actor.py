@@ -66,6 +66,7 @@ from ..behavior_state import (
     window_frame,
 )
 from ..dataset.tokens import make_tokens
+from .batching import forward_flat
 from .config import ControllerCfg
 from .costs import PlanCost, plan_world
 from .guidance import LossGuidance, repeat_frame
@@ -284,12 +285,8 @@ class UniPhysActor(TensorDictModuleBase):
         return t >= 0 and t % c.execute == 0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims != 1:  # e.g. a ParallelEnv's (workers, envs): flatten
-            flat = self.forward(tensordict.reshape(-1))
-            for key in self.out_keys:
-                v = flat.get(key)
-                tensordict.set(key, v.reshape(*tensordict.batch_size, *v.shape[1:]))
-            return tensordict
+        if tensordict.batch_dims != 1:  # e.g. a ParallelEnv's (workers, envs)
+            return forward_flat(self, tensordict)
         td = tensordict
         n = td.batch_size[0]
         if "is_init" not in td.keys():

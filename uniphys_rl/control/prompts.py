@@ -37,6 +37,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
 
 from ..behavior.text import TextEncoder
+from .batching import forward_flat
 
 __all__ = ["PromptSchedule", "PromptScheduler", "STEP_KEY"]
 
@@ -178,12 +179,8 @@ class PromptScheduler(TensorDictModuleBase):
         )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims != 1:  # e.g. a ParallelEnv's (workers, envs): flatten
-            flat = self.forward(tensordict.reshape(-1))
-            for key in self.out_keys:
-                v = flat.get(key)
-                tensordict.set(key, v.reshape(*tensordict.batch_size, *v.shape[1:]))
-            return tensordict
+        if tensordict.batch_dims != 1:  # e.g. a ParallelEnv's (workers, envs)
+            return forward_flat(self, tensordict)
         n = tensordict.batch_size[0]
         if self._override is None or self._override.shape[0] != n:
             self._override = torch.full((n,), -1, dtype=torch.long, device=self.device)

@@ -4,6 +4,8 @@ A recipe names its config class, its trainer class, its default YAML and the fla
 shortcuts for config keys; :func:`run_training` does the rest: parse, build the config (typos and
 wrong types are errors before anything runs), make the TensorBoard logger, build the trainer
 (bad libraries, checkpoints and configs exit with code 2 and one line), train, close, report.
+The evaluation, play and benchmark scripts end the same way: :func:`write_json` writes their
+``--json`` result.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from .. import config as config_lib
 from ..motion import MotionError
 from .checkpoint import CheckpointError
 
-__all__ = ["run_training", "log_scalars", "append_metrics", "write_summary"]
+__all__ = ["run_training", "log_scalars", "append_metrics", "write_summary", "write_json"]
 
 # flags every training recipe has, as shortcuts for config keys
 COMMON_FLAGS: dict[str, tuple[str, str]] = {
@@ -104,3 +106,15 @@ def append_metrics(out: Path, stats: dict[str, float]) -> None:
 def write_summary(out: Path, iteration: int, stats: dict[str, float]) -> None:
     """``out/summary.json``: the last iteration's numbers."""
     (out / "summary.json").write_text(json.dumps({"iteration": iteration, **stats}, indent=1))
+
+
+def write_json(path: str | Path | None, result: dict) -> None:
+    """``result`` as JSON at ``path`` (folders made), then ``wrote <path>``; nothing if no path.
+
+    What a script's ``--json`` flag does with its result (``write_json(args.json, res)``).
+    """
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(result, indent=1))
+    print(f"wrote {path}")

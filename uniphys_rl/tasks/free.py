@@ -122,6 +122,10 @@ class FreeTask(Task):
         return torch.zeros(self.num_envs, device=self.device), {}
 
     def terminated(self, state: SimState):
+        return self._fallen(state)
+
+    def _fallen(self, state: SimState) -> torch.Tensor:
+        """``(N,)`` bool: a fall (:func:`fallen`); what the derived tasks' endings build on."""
         return fallen(
             state.body_pos, state.floor_contact, self.non_foot_ids, self.cfg.fall_height_m
         )

@@ -27,7 +27,7 @@ import torch
 
 from ..motion.library import MotionLib
 from .base import SimState
-from .free import FreeCfg, FreeTask, fallen
+from .free import FreeCfg, FreeTask
 
 __all__ = ["GoalCfg", "GoalTask", "goal_reached"]
 
@@ -171,11 +171,6 @@ class GoalTask(FreeTask):
         )
         self.success = self.count >= self.goal_cfg.success_steps
         return self._fallen(state) | self.success
-
-    def _fallen(self, state: SimState) -> torch.Tensor:
-        return fallen(
-            state.body_pos, state.floor_contact, self.non_foot_ids, self.cfg.fall_height_m
-        )
 
     def metrics(self, state: SimState):
         return {

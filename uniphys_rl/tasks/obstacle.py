@@ -31,7 +31,7 @@ import torch
 
 from ..motion.library import MotionLib
 from .base import SimState
-from .free import FreeCfg, FreeTask, fallen
+from .free import FreeCfg, FreeTask
 
 __all__ = ["ObstacleCfg", "ObstacleTask", "sphere_collision"]
 
@@ -181,11 +181,6 @@ class ObstacleTask(FreeTask):
         down = self._fallen(state)
         self.success = (self.dist >= c.success_distance_m) & ~self.collided & ~down
         return down | self.collided | self.success
-
-    def _fallen(self, state: SimState) -> torch.Tensor:
-        return fallen(
-            state.body_pos, state.floor_contact, self.non_foot_ids, self.cfg.fall_height_m
-        )
 
     def metrics(self, state: SimState):
         return {

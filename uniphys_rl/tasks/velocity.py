@@ -32,7 +32,7 @@ import torch
 
 from ..motion.library import MotionLib
 from .base import SimState
-from .free import FreeCfg, FreeTask, fallen
+from .free import FreeCfg, FreeTask
 
 __all__ = ["VelocityCfg", "VelocityTask", "windowed_velocity"]
 
@@ -154,11 +154,6 @@ class VelocityTask(FreeTask):
         change = (state.step % c.change_every_steps == 0) & (state.step > 0)
         self.target = torch.where(change[:, None], self._draw(self._rng), self.target)
         return self._fallen(state)
-
-    def _fallen(self, state: SimState) -> torch.Tensor:
-        return fallen(
-            state.body_pos, state.floor_contact, self.non_foot_ids, self.cfg.fall_height_m
-        )
 
     def metrics(self, state: SimState):
         c = self.vel_cfg
