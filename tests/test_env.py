@@ -188,3 +188,18 @@ def test_sim_state_observation_matches_the_simulator():
     torch.testing.assert_close(last["body_pos"], env.state.body_pos.float())
     torch.testing.assert_close(last["qpos"], env.state.qpos.float())
     assert "sim" not in HumanoidEnv(FreeTask(), EnvCfg(num_envs=2)).observation_spec.keys()
+
+
+def test_forced_start_times_place_the_reference(lib):
+    env = _env(lib, random_heading=False)
+    walk = lib.index("demo/walk")
+    env.task.set_next_motions(torch.tensor([walk, walk]), torch.tensor([0.0, 1.5]))
+    env.reset()
+    torch.testing.assert_close(env.task.time, torch.tensor([0.0, 1.5]))
+    ref = lib.get_state(torch.tensor([walk, walk]), torch.tensor([0.0, 1.5]))
+    # same pose (hinges) as the library at those times; the root is moved over the origin
+    torch.testing.assert_close(env.state.qpos[:, 7:].float(), ref["qpos"][:, 7:], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="start_times"):
+        env.task.set_next_motions(torch.tensor([walk, walk]), torch.tensor([0.0, 99.0]))
+    with pytest.raises(ValueError, match=r"start_times must be \(2,\)"):
+        env.task.set_next_motions(torch.tensor([walk, walk]), torch.tensor([0.0]))

@@ -89,6 +89,7 @@ class TrackingTask(Task):
         self.lib = motion_lib
         self.cfg = cfg
         self._forced_ids: torch.Tensor | None = None
+        self._forced_times: torch.Tensor | None = None
 
     def bind(self, num_envs, device, control_dt):
         super().bind(num_envs, device, control_dt)
@@ -135,13 +136,29 @@ class TrackingTask(Task):
         }
 
     # ------------------------------------------------------------------ episodes
-    def set_next_motions(self, motion_ids: torch.Tensor) -> None:
-        """Clip ids ``(N,)`` that the next reset of every env uses (e.g. for evaluation)."""
+    def set_next_motions(
+        self, motion_ids: torch.Tensor, start_times: torch.Tensor | None = None
+    ) -> None:
+        """Clip ids ``(N,)`` that the next reset of every env uses (e.g. for evaluation), and
+        optionally their start times ``(N,)`` in seconds (e.g. a long clip tracked in pieces);
+        without them the task's own rule (``random_start``) applies."""
         if motion_ids.shape != (self.num_envs,):
             raise ValueError(
                 f"motion_ids must be ({self.num_envs},), got {tuple(motion_ids.shape)}"
             )
+        if start_times is not None and start_times.shape != (self.num_envs,):
+            raise ValueError(
+                f"start_times must be ({self.num_envs},), got {tuple(start_times.shape)}"
+            )
         self._forced_ids = motion_ids.to(self.device, torch.long)
+        self._forced_times = None
+        if start_times is not None:
+            ids = self._forced_ids
+            dur = self.lib.durations[ids]
+            t = start_times.to(self.device, torch.float32)
+            if bool(((t < 0) | (t + self.control_dt > dur + 1e-6)).any()):
+                raise ValueError("start_times must lie in [0, clip duration - one control step]")
+            self._forced_times = t
 
     def _query(self, times: torch.Tensor) -> TensorDict:
         st = self.lib.get_state(self.motion_ids, times, heading=self.heading, offset=self.offset)
@@ -154,7 +171,9 @@ class TrackingTask(Task):
             self._forced_ids = None
         else:
             ids = self.lib.sample_motions(n, generator=generator)
-        if self.cfg.random_start:
+        if self._forced_times is not None:
+            t0, self._forced_times = self._forced_times, None
+        elif self.cfg.random_start:
             t0 = self.lib.sample_times(ids, truncate_s=self.control_dt, generator=generator)
         else:
             t0 = torch.zeros(n, device=dev)
