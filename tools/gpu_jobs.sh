@@ -3,6 +3,8 @@
 # state lives in /tmp/jobs on the warm machine; what is shipped or measured goes to $OUT.
 #
 #   bash tools/gpu_jobs.sh install K N        # copy wheel part .gpuK; at K == N install them
+#        (PART_MB=34 bash ../shared/tools/gpu_wheels.sh: a part + the working tree, 24 MB with the
+#        shipped checkpoints, + .gpulib must stay under the 64 MB upload of one call)
 #   bash tools/gpu_jobs.sh tracker SECS NAME...  # train trackers concurrently, then evaluate
 #        NAME: all   = every real clip (.gpulib/real_lib), evaluated on it (the shipped tracker)
 #              split = .gpulib/train_lib (CMU subjects 07, 08, 09 held out), evaluated on both
@@ -43,7 +45,7 @@ tracker)
     done ;;
 pulse)
     SECS=$2; R=""; [ -f "$J/pulse/last.pt" ] && R="--resume $J/pulse/last.pt"
-    T="$J/all/last.pt"; [ -f "$T" ] || T=.gpulib/tracker_all.pt   # a fresh machine: the carried one
+    T="$J/all/last.pt"; [ -f "$T" ] || T=uniphys_rl/assets/tracker.pt   # a fresh machine: the shipped one
     python -c "import torch, mujoco_warp" 2>/dev/null || { echo "wheels not installed"; exit 3; }
     python recipes/train_pulse.py --recipe recipes/pulse_gpu.yaml --teacher "$T" \
         --motions .gpulib/real_lib --out "$J/pulse" $R --no-tensorboard time_limit_s="$SECS" \
