@@ -30,7 +30,6 @@ Example:
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 import os
 import time
@@ -44,7 +43,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler, Sampler
+from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from .. import config as config_lib
@@ -53,6 +52,7 @@ from ..learning.checkpoint import CheckpointError, load_checkpoint
 from ..learning.run_cli import log_scalars, write_summary
 from .checkpoint import KIND, UniPhysBundle, save_uniphys, uniphys_compat
 from .config import DiffusionCfg, UniPhysModelCfg
+from .data import CLIP_KEYS, EpochSampler, check_dataset, collate_clips, dataset_name, load_dataset
 from .diffusion import Diffusion
 from .ema import ema_decay, load_ema_state, make_ema
 from .eval_hooks import (
@@ -83,10 +83,8 @@ __all__ = [
     "load_dataset",
     "collate_clips",
     "train_flops_per_token",
+    "CLIP_KEYS",
 ]
-
-CLIP_KEYS = ("tokens", "text_emb", "has_text")
-"""What each clip of the dataset holds: ``tokens (T, 398)``, ``text_emb (D,)``, ``has_text ()``."""
 
 
 # ----------------------------------------------------------------------------------- configs
@@ -273,97 +271,6 @@ def train_flops_per_token(cfg: UniPhysModelCfg, seq_len: int) -> float:
     return 6.0 * macs
 
 
-# ------------------------------------------------------------------------------------- data
-def load_dataset(cfg: DataCfg):
-    """The training clips of ``cfg`` (memory-mapped by the dataset class)."""
-    factory = config_lib.import_object(cfg.dataset, "data.dataset")
-    return factory(
-        cfg.root,
-        clip_len=cfg.clip_len,
-        stride=cfg.stride,
-        split=cfg.split,
-        text_encoder=cfg.text_encoder,
-        require_text=cfg.require_text,
-    )
-
-
-def _dataset_name(dataset) -> str:
-    root = getattr(dataset, "root", None)
-    return f"dataset {root}" if root is not None else f"dataset {type(dataset).__name__}"
-
-
-def check_dataset(dataset, cfg: UniPhysTrainCfg) -> None:
-    """Refuse a dataset whose schema does not fit the network of ``cfg``.
-
-    Raises:
-        ConfigError: naming every mismatch (state, latent, token or text sizes, clip length,
-            text encoder, normaliser size, too few clips for one batch).
-    """
-    where = _dataset_name(dataset)
-    schema = getattr(dataset, "schema", None)
-    if not isinstance(schema, Mapping):
-        raise config_lib.ConfigError(f"{where}: has no .schema dict (z_dim, state_dim, ...)")
-    m = cfg.model
-    problems = []
-    for key, name, want in (
-        ("z_dim", "model.z_dim", m.z_dim),
-        ("state_dim", "model.state_dim", m.state_dim),
-        ("token_dim", "model.z_dim + model.state_dim", m.token_dim),
-        ("text_dim", "model.text_dim", m.text_dim),
-    ):
-        if schema.get(key) != want:
-            problems.append(f"its {key} is {schema.get(key)!r} but {name} is {want}")
-    clip_len = schema.get("clip_len")
-    if not isinstance(clip_len, int) or clip_len > m.max_len:
-        problems.append(f"its clip_len {clip_len!r} is more than model.max_len {m.max_len}")
-    encoder = str(schema.get("text_encoder", "")).lower()
-    if encoder != cfg.data.text_encoder.lower():
-        problems.append(
-            f"its text embeddings are from {schema.get('text_encoder')!r} but data.text_encoder "
-            f"is {cfg.data.text_encoder!r}"
-        )
-    norm = getattr(dataset, "normalizer", None)
-    if not isinstance(norm, Normalizer) or norm.dim != m.token_dim:
-        have = norm.dim if isinstance(norm, Normalizer) else None
-        problems.append(f"its normalizer has {have} dims, the tokens {m.token_dim}")
-    if len(dataset) < cfg.batch_size:
-        problems.append(f"it has {len(dataset)} clips, fewer than one batch ({cfg.batch_size})")
-    if problems:
-        raise config_lib.ConfigError(f"{where} does not fit this run: " + "; ".join(problems))
-
-
-def collate_clips(items) -> dict[str, Tensor]:
-    """Clips -> a batch: ``tokens (B, T, 398)``, ``text_emb (B, D)``, ``has_text (B,)``.
-
-    ``items`` is a list of clips (TensorDicts or mappings with :data:`CLIP_KEYS`), or one
-    already batched TensorDict (a dataset with ``__getitems__``).
-    """
-    if not isinstance(items, list | tuple):
-        return {k: items[k] for k in CLIP_KEYS}
-    return {k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in CLIP_KEYS}
-
-
-class _EpochSampler(Sampler[int]):
-    """This process's share of a seeded shuffle (:class:`DistributedSampler`, one permutation
-    per epoch), which can start part-way into an epoch (to resume)."""
-
-    def __init__(self, dataset, world: int, rank: int, seed: int) -> None:
-        self.base = DistributedSampler(
-            dataset, num_replicas=world, rank=rank, shuffle=True, seed=seed, drop_last=True
-        )
-        self.skip = 0
-
-    def set_epoch(self, epoch: int, skip: int = 0) -> None:
-        self.base.set_epoch(epoch)
-        self.skip = skip
-
-    def __iter__(self):
-        return itertools.islice(iter(self.base), self.skip, None)
-
-    def __len__(self) -> int:
-        return max(len(self.base) - self.skip, 0)
-
-
 # ------------------------------------------------------------------------------ distributed
 @dataclass(frozen=True)
 class _Dist:
@@ -503,7 +410,7 @@ class UniPhysTrainer:
         self.best: float | None = None
         if ckpt is not None:
             self._restore(ckpt, resume)
-        self.sampler = _EpochSampler(self.dataset, world, self.dist.rank, cfg.seed)
+        self.sampler = EpochSampler(self.dataset, world, self.dist.rank, cfg.seed)
         nw = cfg.data.num_workers
         self.loader = DataLoader(
             self.dataset,
@@ -552,7 +459,7 @@ class UniPhysTrainer:
             if ckpt["compat"].get(k) != v:
                 raise CheckpointError(
                     f"{path}: trained on data with {k} = {ckpt['compat'].get(k)!r}, this "
-                    f"{_dataset_name(self.dataset)} has {v!r}"
+                    f"{dataset_name(self.dataset)} has {v!r}"
                 )
 
     def _restore(self, ckpt: dict, path) -> None:
