@@ -45,7 +45,13 @@ import torch
 from .. import config as config_lib
 from ..behavior_state import Normalizer
 from ..character.skeleton import default_skeleton
-from ..learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ..learning.checkpoint import (
+    CheckpointError,
+    float_state_dict,
+    half_state_dict,
+    load_checkpoint,
+    save_checkpoint,
+)
 from .config import DiffusionCfg, UniPhysModelCfg
 from .diffusion import Diffusion
 from .model import UniPhysTransformer
@@ -128,14 +134,10 @@ class UniPhysBundle:
             "normalizer": {
                 k: v.detach().cpu().float() for k, v in self.normalizer.state_dict().items()
             },
-            "weights": _half(weights) if half else weights,
+            "weights": half_state_dict(weights) if half else weights,
             "step": step,
             "samples": samples,
         }
-
-
-def _half(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
 
 
 def save_uniphys(
@@ -191,8 +193,8 @@ def export_uniphys(src: str | Path, dst: str | Path, half: bool = True) -> Path:
     """
     ckpt = _read(src, None)
     out = {k: v for k, v in ckpt.items() if k not in ("train", "format")}
-    weights = {k: v.float() if v.dtype == torch.float16 else v for k, v in out["weights"].items()}
-    out["weights"] = _half(weights) if half else weights
+    weights = float_state_dict(out["weights"])
+    out["weights"] = half_state_dict(weights) if half else weights
     return save_checkpoint(dst, out)
 
 
@@ -219,7 +221,7 @@ def load_uniphys(
     except (config_lib.ConfigError, ValueError) as e:
         raise CheckpointError(f"{path}: its network config does not load here ({e})") from None
     model = UniPhysTransformer(mcfg)
-    weights = {k: v.float() if v.dtype == torch.float16 else v for k, v in ckpt["weights"].items()}
+    weights = float_state_dict(ckpt["weights"])
     try:
         model.load_state_dict(weights)
     except RuntimeError as e:

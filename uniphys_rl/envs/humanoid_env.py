@@ -75,6 +75,14 @@ class EnvCfg:
     observe_sim_state: bool = False
 
 
+def _zero_rows(tensors: dict[str, torch.Tensor], rows: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``tensors`` ``{k: (N, ...)}`` with the envs where ``rows (N,)`` is true set to zero."""
+    return {
+        k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), torch.zeros_like(v), v)
+        for k, v in tensors.items()
+    }
+
+
 def pd_action_map(
     skeleton: Skeleton, knee_scale: float = 5.0, device=None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -170,10 +178,7 @@ class HumanoidEnv(EnvBase):
             return {}
         vals = {k: getattr(state, k).to(torch.float32) for k in SIM_STATE_SHAPES}
         if bad is not None:  # a diverged env reports zeros, as its other observations
-            vals = {
-                k: torch.where(bad.view(-1, *[1] * (v.dim() - 1)), torch.zeros_like(v), v)
-                for k, v in vals.items()
-            }
+            vals = _zero_rows(vals, bad)
         return {"sim": TensorDict(vals, batch_size=self.batch_size, device=self.device)}
 
     @property
@@ -227,12 +232,9 @@ class HumanoidEnv(EnvBase):
         metrics = self.task.metrics(state)
         obs = self.task.observe(state)
         # a diverged env must not poison the batch: zero its numbers, terminate it
-        obs = {
-            k: torch.where(bad.view(-1, *[1] * (v.dim() - 1)), torch.zeros_like(v), v)
-            for k, v in obs.items()
-        }
+        obs = _zero_rows(obs, bad)
         reward = torch.where(bad, torch.zeros_like(reward), reward)
-        terms = {k: torch.where(bad, torch.zeros_like(v), v) for k, v in terms.items()}
+        terms = _zero_rows(terms, bad)
         self._nonfinite_count += bad.sum()
         obs.update(self._sim_obs(state, bad))
         td = TensorDict(obs, batch_size=self.batch_size, device=self.device)
