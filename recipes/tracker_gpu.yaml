@@ -1,7 +1,7 @@
 # Tracker training on one GPU with the Warp backend (the shipped tracker's recipe).
 motions: runs/real_lib
 env:
-  num_envs: 8192
+  num_envs: 16384
   backend: warp
   device: cuda
 ppo:
@@ -10,6 +10,10 @@ ppo:
   epochs: 4
   lr: 5.0e-5
 model:
+  # the policy mean = the action that PD-targets the reference's next pose + the MLP: starts at
+  # 8.9 steps before termination instead of 1.8 and learns faster in the same frames
+  # (CPU comparison in BENCHMARKS.md, tracker)
+  residual: true
   actor_hidden: [1024, 1024, 512, 512]
   critic_hidden: [1024, 1024, 512, 512]
 iterations: 5000

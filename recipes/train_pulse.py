@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
         argv,
         doc=__doc__,
         cfg_cls=PulseTrainCfg,
+        kind="pulse",
         trainer_cls=PulseTrainer,
         default_recipe=Path(__file__).with_name("pulse.yaml"),
         flags={"teacher": ("teacher", "tracker checkpoint (sets teacher)")},

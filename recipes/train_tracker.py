@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
         argv,
         doc=__doc__,
         cfg_cls=TrackerTrainCfg,
+        kind="tracker",
         trainer_cls=TrackerTrainer,
         default_recipe=Path(__file__).with_name("tracker.yaml"),
         flags=None,

@@ -159,3 +159,109 @@ def test_hard_negative_weights_follow_failures(tmp_path):
     w = tr.lib.weights
     assert w[3] == w.max() and w[0] == pytest.approx(cfg.hard_negative.floor)
     tr.close()
+
+
+def test_residual_tracker_starts_on_the_reference_and_trains(tmp_path):
+    from uniphys_rl.character.skeleton import default_skeleton
+    from uniphys_rl.envs.humanoid_env import pd_action_map
+    from uniphys_rl.learning.tracker import TrackerModel, TrackerModelCfg
+    from uniphys_rl.learning.train_pulse import teacher_module
+
+    model = TrackerModel(TrackerModelCfg(actor_hidden=(32,), critic_hidden=(32,), residual=True))
+    assert model.actor_in_keys == ["proprio", "goal", "ref_dof"]
+    ref = (torch.rand(3, 69) * 2 - 1) * 2.5
+    td = TensorDict(
+        {"proprio": torch.randn(3, 358), "goal": torch.randn(3, 576), "ref_dof": ref}, [3]
+    )
+    _, scale = pd_action_map(default_skeleton())
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = model.actor()(td.clone())["action"]
+    # the near-zero initial MLP leaves the action that PD-targets the reference pose
+    torch.testing.assert_close(a, ref / scale, atol=0.05, rtol=0)
+    assert teacher_module(model).in_keys == ["proprio", "goal", "ref_dof"]
+    with pytest.raises(ValueError, match="ref_dof"):
+        model.actor_net(td["proprio"], td["goal"])
+    # trains, adapts its learning rate to the KL target, exports and reloads as residual
+    cfg = config_lib.load(
+        TrackerTrainCfg,
+        REPO / "recipes" / "tracker.yaml",
+        [*TINY, f"out_dir={tmp_path}", "iterations=2", "model.residual=true",
+         "ppo.desired_kl=1e-9", "ppo.lr=1e-4", "ppo.lr_min=1e-5"],
+    )  # fmt: skip
+    tr = TrackerTrainer(cfg)
+    stats = tr.train(progress=False)
+    tr.close()
+    assert stats["lr"] < 1e-4 and stats["lr"] >= 1e-5  # KL far above a 1e-9 target: lowered
+    model2, _ = load_tracker(export_tracker(tmp_path / "last.pt", tmp_path / "small.pt"))
+    assert model2.cfg.residual and model2.actor_in_keys[-1] == "ref_dof"
+    bad = config_lib.load(
+        TrackerTrainCfg,
+        REPO / "recipes" / "tracker.yaml",
+        [*TINY, f"out_dir={tmp_path}", "model.residual=true", "env.knee_scale=3.0"],
+    )
+    with pytest.raises(config_lib.ConfigError, match="knee_scale"):
+        TrackerTrainer(bad)
+    with pytest.raises(config_lib.ConfigError, match="desired_kl"):
+        TrackerTrainer(
+            config_lib.load(
+                TrackerTrainCfg,
+                REPO / "recipes" / "tracker.yaml",
+                [*TINY, f"out_dir={tmp_path}", "ppo.desired_kl=-1"],
+            )  # fmt: skip
+        )
+
+
+def test_collected_observations_are_what_the_policy_saw():
+    from tensordict.nn import TensorDictModule
+    from torchrl.collectors import Collector
+
+    from uniphys_rl.envs import EnvCfg, HumanoidEnv
+    from uniphys_rl.motion import MotionLib, demo_motions
+    from uniphys_rl.tasks import TrackingTask
+
+    keys = ("proprio", "goal", "ref_dof")
+
+    def policy(*obs):  # zero actions (envs fall and reset at different steps); a copy of the obs
+        return (torch.zeros(obs[0].shape[0], 69), *(o.clone() for o in obs))
+
+    env = HumanoidEnv(TrackingTask(MotionLib.from_motions(demo_motions())), EnvCfg(num_envs=3))
+    module = TensorDictModule(
+        policy, in_keys=list(keys), out_keys=["action", *(f"seen_{k}" for k in keys)]
+    )
+    collector = Collector(
+        env, module, frames_per_batch=120, total_frames=240, auto_register_policy_transforms=False
+    )
+    for data in collector:
+        assert int(data["next", "done"].sum()) >= 2
+        # partial resets rewrite the task's reference rows in place: the stored observations
+        # (PPO recomputes log-probabilities from them) must still be the ones the policy acted on
+        for k in keys:
+            assert torch.equal(data[k], data[f"seen_{k}"]), k
+    collector.shutdown()
+
+
+def test_cli_resume_uses_the_checkpoint_config(tmp_path):
+    res = _cli(
+        "train_tracker.py", "--iterations", "1", "--out", tmp_path, "--no-tensorboard", *TINY,
+        "model.residual=true", "model.actor_hidden=[16]",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    # no --recipe: the run's own config (residual, 16 units), overrides on top
+    res = _cli(
+        "train_tracker.py",
+        "--resume",
+        tmp_path / "last.pt",
+        "--iterations",
+        "2",
+        "--no-tensorboard",
+    )
+    assert res.returncode == 0, res.stderr
+    ckpt = load_checkpoint(tmp_path / "last.pt", "tracker")
+    assert ckpt["iteration"] == 2 and ckpt["config"]["model"]["residual"] is True
+    # another network than the checkpoint's: one clear line, no traceback
+    res = _cli(
+        "train_tracker.py", "--recipe", REPO / "recipes" / "tracker.yaml", "--resume",
+        tmp_path / "last.pt", "--out", tmp_path / "other", "--no-tensorboard", *TINY,
+    )  # fmt: skip
+    assert res.returncode == 2 and "does not match this run's config" in res.stderr
+    assert "Traceback" not in res.stderr

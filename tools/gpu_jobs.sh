@@ -23,13 +23,15 @@ install)
         python -c "import torch, warp, mujoco_warp, torchrl; print(torch.cuda.get_device_name(), warp.__version__)"
     fi ;;
 tracker)
-    SECS=$2; shift 2; N=$#; ENVS=$(( 8192 / N )); mkdir -p "$J"
+    # one run: the recipe's 16,384 envs; several share the GPU (slower in total: launch-bound)
+    SECS=$2; shift 2; N=$#; SHARE=""; mkdir -p "$J"
+    [ "$N" -gt 1 ] && SHARE="env.num_envs=$(( 8192 / N )) ppo.minibatch_size=16384"
     nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
     for NAME in "$@"; do
         LIB=.gpulib/real_lib; [ "$NAME" = split ] && LIB=.gpulib/train_lib
         R=""; [ -f "$J/$NAME/last.pt" ] && R="--resume $J/$NAME/last.pt"
         python recipes/train_tracker.py --recipe recipes/tracker_gpu.yaml --motions "$LIB" --out "$J/$NAME" \
-            $R --no-tensorboard time_limit_s="$SECS" env.num_envs=$ENVS ppo.minibatch_size=16384 \
+            $R --no-tensorboard time_limit_s="$SECS" $SHARE \
             log_every=10 ${EXTRA_T:-} > "$J/$NAME.log" 2>&1 &
     done
     wait

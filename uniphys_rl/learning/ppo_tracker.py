@@ -49,7 +49,10 @@ _CRITIC_PREFIXES = ("critic_net.", "value_norm.")
 
 @dataclass(frozen=True)
 class PPOCfg:
-    """PPO hyper-parameters (reference: 3072 envs, horizon 32, minibatch 16384, 6 epochs...)."""
+    """PPO hyper-parameters (reference: 3072 envs, horizon 32, minibatch 16384, 6 epochs...).
+
+    ``lr`` is the fixed learning rate, or the starting one with ``desired_kl``.
+    """
 
     horizon: int = 32
     minibatch_size: int = 16384
@@ -61,6 +64,13 @@ class PPOCfg:
     critic_coef: float = 5.0
     max_grad_norm: float = 50.0
     normalize_advantage: bool = True
+    # adaptive learning rate (the rsl_rl / legged_gym rule on the exact Gaussian KL between the
+    # collecting and the updated policy, once per iteration: per minibatch it oscillates):
+    # lr / 1.5 above 2 x desired_kl, lr x 1.5 below desired_kl / 2, kept in [lr_min, lr_max];
+    # None = the fixed ``lr``
+    desired_kl: float | None = None
+    lr_min: float = 1e-6
+    lr_max: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -158,6 +168,17 @@ class TrackerTrainer:
         self.cfg = cfg
         self.out = Path(cfg.out_dir)
         torch.manual_seed(cfg.seed)
+        if cfg.model.residual and cfg.model.knee_scale != cfg.env.knee_scale:
+            raise config_lib.ConfigError(
+                f"model.knee_scale ({cfg.model.knee_scale}) must equal env.knee_scale "
+                f"({cfg.env.knee_scale}) for a residual tracker"
+            )
+        kl = cfg.ppo.desired_kl
+        if kl is not None and not (kl > 0 and 0 < cfg.ppo.lr_min <= cfg.ppo.lr_max):
+            raise config_lib.ConfigError(
+                f"ppo.desired_kl must be > 0 and 0 < lr_min <= lr_max, got {kl}, "
+                f"{cfg.ppo.lr_min}, {cfg.ppo.lr_max}"
+            )
         ckpt = load_checkpoint(resume, "tracker", tracker_compat()) if resume else None
         lib = load_motions(cfg.motions, cfg.env.device)
         self.lib = lib
@@ -219,7 +240,13 @@ class TrackerTrainer:
         }
 
     def _restore(self, ckpt: dict) -> None:
-        self.model.load_state_dict(ckpt["model"])
+        try:
+            self.model.load_state_dict(ckpt["model"])
+        except RuntimeError as e:
+            raise CheckpointError(
+                "the checkpoint's network does not match this run's config (resume with its own "
+                f"config: leave out --recipe, or pass the run's config.yaml): {str(e)[:300]}"
+            ) from None
         self.optim.load_state_dict(ckpt["optim"])
         self.iteration = int(ckpt["iteration"])
         self.frames = int(ckpt["frames"])
@@ -273,7 +300,39 @@ class TrackerTrainer:
                         sums[k] = sums.get(k, 0.0) + losses[k].detach()
                 sums["grad_norm"] = sums.get("grad_norm", 0.0) + gn.detach()
                 n += 1
-        return {k: float(v) / n for k, v in sums.items()}
+        out = {k: float(v) / n for k, v in sums.items()}
+        out["lr"] = float(self.optim.param_groups[0]["lr"])  # the rate this iteration used
+        if p.desired_kl is not None:
+            out["kl"] = self._policy_kl(mb)
+            self._adapt_lr(out["kl"])
+        return out
+
+    @torch.no_grad()
+    def _policy_kl(self, mb: TensorDict) -> float:
+        """Exact KL(collecting policy || current policy) on minibatch ``mb``, mean over samples
+        (the Gaussians' ``loc`` / ``scale`` were stored by the collector)."""
+        keys = self.model.actor_in_keys
+        loc, scale = self.model.actor_net(*(mb[k] for k in keys))
+        loc0, scale0 = mb["loc"], mb["scale"]
+        kl = (
+            torch.log(scale / scale0)
+            + (scale0.square() + (loc0 - loc).square()) / (2 * scale.square())
+            - 0.5
+        )
+        return float(kl.sum(-1).mean())
+
+    def _adapt_lr(self, k: float) -> None:
+        """The rsl_rl rule on this iteration's policy KL ``k``."""
+        p = self.cfg.ppo
+        g = self.optim.param_groups[0]
+        if k > 2.0 * p.desired_kl:
+            lr = max(p.lr_min, g["lr"] / 1.5)
+        elif k < 0.5 * p.desired_kl:
+            lr = min(p.lr_max, g["lr"] * 1.5)
+        else:
+            return
+        for group in self.optim.param_groups:
+            group["lr"] = lr
 
     def _stats(self, data: TensorDict) -> dict[str, float]:
         nx = data["next"]

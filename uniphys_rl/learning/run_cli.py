@@ -38,16 +38,23 @@ def run_training(
     cfg_cls: type,
     trainer_cls: type,
     default_recipe: Path,
+    kind: str,
     flags: dict[str, tuple[str, str]] | None = None,
     summary: Callable[[dict], str] | None = None,
 ) -> int:
-    """The whole ``main`` of a training recipe; returns the process exit code."""
+    """The whole ``main`` of a training recipe; returns the process exit code.
+
+    ``--resume CKPT`` without ``--recipe`` continues with the config saved in ``CKPT`` (a
+    ``kind`` checkpoint), the command line's overrides on top (``time_limit_s=...``).
+    """
     all_flags = {**COMMON_FLAGS, **(flags or {})}
     ap = argparse.ArgumentParser(
         description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument(
-        "--recipe", default=str(default_recipe), help="YAML recipe (overrides the defaults)"
+        "--recipe",
+        help=f"YAML recipe (overrides the defaults; default {default_recipe.name}, or with "
+        "--resume the checkpoint's own config)",
     )
     for name, (_, help_text) in all_flags.items():
         ap.add_argument(f"--{name}", help=help_text)
@@ -64,7 +71,16 @@ def run_training(
     if args.iterations is not None:
         extra.append(f"iterations={args.iterations}")
     try:
-        cfg = config_lib.load(cfg_cls, args.recipe, [*args.overrides, *extra])
+        overrides = [*args.overrides, *extra]
+        if args.resume and args.recipe is None:
+            from .checkpoint import load_checkpoint
+
+            saved = load_checkpoint(args.resume, kind).get("config")
+            if saved is None:
+                raise CheckpointError(f"{args.resume}: has no config; pass --recipe")
+            cfg = config_lib.from_dict(cfg_cls, saved, overrides, where=str(args.resume))
+        else:
+            cfg = config_lib.load(cfg_cls, args.recipe or default_recipe, overrides)
         logger = None
         if not args.no_tensorboard:
             from torchrl.record.loggers import TensorboardLogger

@@ -41,7 +41,7 @@ from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .ppo_tracker import load_motions, load_tracker
 from .pulse import PulseModel, PulseModelCfg, ar1_smoothness, gaussian_kl, pulse_compat
 from .run_cli import append_metrics, log_scalars, write_summary
-from .tracker import OBS_KEYS, TrackerModel
+from .tracker import TrackerModel
 
 __all__ = ["PulseLossCfg", "PulseTrainCfg", "PulseTrainer", "teacher_module"]
 
@@ -95,13 +95,15 @@ class _TeacherMean(nn.Module):
         super().__init__()
         self.teacher = teacher
 
-    def forward(self, proprio: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return self.teacher.actor_net(proprio, goal)[0]
+    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
+        return self.teacher.actor_net(*obs)[0]
 
 
 def teacher_module(teacher: TrackerModel, out_key: str = "teacher_action") -> TensorDictModule:
-    """The tracker's deterministic action ``("proprio", "goal") -> out_key (N, 69)``."""
-    return TensorDictModule(_TeacherMean(teacher), in_keys=list(OBS_KEYS), out_keys=[out_key])
+    """The tracker's deterministic action ``("proprio", "goal"[, "ref_dof"]) -> out_key (N, 69)``."""
+    return TensorDictModule(
+        _TeacherMean(teacher), in_keys=teacher.actor_in_keys, out_keys=[out_key]
+    )
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -200,7 +202,13 @@ class PulseTrainer:
         }
 
     def _restore(self, ckpt: dict) -> None:
-        self.model.load_state_dict(ckpt["model"])
+        try:
+            self.model.load_state_dict(ckpt["model"])
+        except RuntimeError as e:
+            raise CheckpointError(
+                "the checkpoint's network does not match this run's config (resume with its own "
+                f"config: leave out --recipe, or pass the run's config.yaml): {str(e)[:300]}"
+            ) from None
         self.optim.load_state_dict(ckpt["optim"])
         self.iteration = int(ckpt["iteration"])
         self.frames = int(ckpt["frames"])

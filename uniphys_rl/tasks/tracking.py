@@ -1,7 +1,8 @@
 """Motion tracking (PHC-style): follow the next frame of a reference clip from a motion library.
 
-Observations: ``"proprio" (N, 358)`` and ``"goal" (N, 576)`` (the reference one control step ahead,
-relative to the character). Reward: four exp-kernel terms on the reference *now* minus a power
+Observations: ``"proprio" (N, 358)``, ``"goal" (N, 576)`` (the reference one control step ahead,
+relative to the character) and ``"ref_dof" (N, 69)`` (that reference's hinge angles, rad: what a
+residual tracker adds its output to). Reward: four exp-kernel terms on the reference *now* minus a power
 penalty. Terminated: any non-foot body farther than ``termination_distance_m`` from its reference,
 or the mean body error above ``success_threshold_m``. Truncated: the clip ended.
 
@@ -27,7 +28,7 @@ from dataclasses import dataclass, field
 import torch
 from tensordict import TensorDict
 
-from ..character.skeleton import FOOT_BODIES, NUM_BODIES
+from ..character.skeleton import FOOT_BODIES, NUM_BODIES, NUM_DOFS
 from ..kinematics import lowest_foot_height, skeleton_tensors
 from ..motion.library import MotionLib
 from .base import SimState, Task
@@ -113,7 +114,11 @@ class TrackingTask(Task):
 
     # ------------------------------------------------------------------ spec
     def observation_shapes(self):
-        return {"proprio": (PROPRIO_DIM,), "goal": (goal_dim(NUM_BODIES),)}
+        return {
+            "proprio": (PROPRIO_DIM,),
+            "goal": (goal_dim(NUM_BODIES),),
+            "ref_dof": (NUM_DOFS,),
+        }
 
     def reward_term_names(self):
         return ["r_pos", "r_rot", "r_lin_vel", "r_ang_vel", "power_penalty"]
@@ -230,6 +235,9 @@ class TrackingTask(Task):
                 state.body_pos, state.body_rot, state.body_lin_vel, state.body_ang_vel
             ),
             "goal": tracking_goal(*self._sim_and_ref(state, self.ref_next)),
+            # a copy: partial resets write ref_next in place, and a view would change the
+            # observation the policy already acted on
+            "ref_dof": self.ref_next["qpos"][:, 7:].clone(),
         }
 
     def reward(self, state: SimState):
