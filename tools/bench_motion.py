@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict
 
 from uniphys_rl.kinematics import forward_kinematics, local_rot_from_dof, velocity_kinematics
+from uniphys_rl.learning.run_cli import write_json
 from uniphys_rl.motion import FRAME_KEYS, MotionLib, demo_motions, prepare
 from uniphys_rl.motion.library import write_index
 
@@ -201,9 +202,7 @@ def main(argv=None):
     if args.amass_scale_frames:
         res["amass_scale"] = bench_amass_scale(args.amass_scale_frames, args.device, args.queries)
     print(json.dumps(res, indent=1))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=1))
+    write_json(args.json, res)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,11 @@ and what the rate means for the paper's run (15 k epochs of 15.7 h of 30 fps mot
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import statistics
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import torch
 
@@ -38,6 +36,7 @@ from uniphys_rl.behavior.train import (
     train_flops_per_token,
 )
 from uniphys_rl.behavior_state import Normalizer
+from uniphys_rl.learning.run_cli import write_json
 
 PAPER_RUN = {
     "hours": 15.7,
@@ -189,9 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     r = bench(args)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(r, indent=1))
+    write_json(args.json, r)
     mem = f"{r['peak_mem_gib']:.1f} GiB" if r["peak_mem_gib"] is not None else "n/a"
     print(
         f"{r['config']} ({r['params'] / 1e6:.1f} M), batch {r['batch']} x {r['seq']}, "

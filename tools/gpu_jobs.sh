@@ -9,6 +9,8 @@
 #        NAME: all   = every real clip (.gpulib/real_lib), evaluated on it (the shipped tracker)
 #              split = .gpulib/train_lib (CMU subjects 07, 08, 09 held out), evaluated on both
 #   bash tools/gpu_jobs.sh pulse SECS         # distil the 'all' tracker, then evaluate
+#   bash tools/gpu_jobs.sh measure SECS       # throughput only: SECS of PULSE distillation from
+#        the shipped tracker, then the controller benchmark with the shipped behaviour model
 set -uo pipefail
 JOB=$1
 export PYTHONPATH=/tmp/site:. WARP_CACHE_PATH=/tmp/warpcache PYTHONUNBUFFERED=1
@@ -57,6 +59,15 @@ pulse)
     python recipes/evaluate.py --stage pulse --checkpoint "$J/pulse/last.pt" --teacher "$T" \
         --motions .gpulib/real_lib --device $DEV --num-envs 64 --prior-episodes 64 --prior-seconds 30 \
         --json "$OUT/eval_pulse.json" 2>&1 | quiet | tail -8 ;;
+measure)
+    SECS=$2; nvidia-smi --query-gpu=name --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
+    python recipes/train_pulse.py --recipe recipes/pulse_gpu.yaml --teacher uniphys_rl/assets/tracker.pt \
+        --motions .gpulib/real_lib --out "$J/pulse_tp" --no-tensorboard time_limit_s="$SECS" \
+        log_every=5 ${EXTRA_P:-} 2>&1 | quiet | tail -3
+    cp "$J/pulse_tp/summary.json" "$OUT/pulse_throughput_summary.json"
+    cp "$J/pulse_tp/metrics.jsonl" "$OUT/pulse_throughput_metrics.jsonl"
+    timeout "${BENCH_S:-240}" python tools/bench_controller.py --device $DEV --model uniphys_rl/assets/uniphys.pt \
+        --plans 5 ${EXTRA_C:-} --json "$OUT/controller_bench.json" 2>&1 | tail -45 ;;
 *) echo "unknown job $1"; exit 2 ;;
 esac
 # at most 8 files come back from $OUT: the small ones travel as one archive
