@@ -203,3 +203,49 @@ def test_forced_start_times_place_the_reference(lib):
         env.task.set_next_motions(torch.tensor([walk, walk]), torch.tensor([0.0, 99.0]))
     with pytest.raises(ValueError, match=r"start_times must be \(2,\)"):
         env.task.set_next_motions(torch.tensor([walk, walk]), torch.tensor([0.0]))
+
+
+def _rollout_outputs(env, steps: int) -> list:
+    """``steps`` of ``step_and_maybe_reset`` under fixed random actions (independent of the
+    observations, so the physics is the same whatever the task computes)."""
+    env.set_seed(5)
+    g = torch.Generator().manual_seed(1)
+    td = env.reset()
+    outs = []
+    for _ in range(steps):
+        td["action"] = torch.rand(env.batch_size[0], 69, generator=g) * 2 - 1
+        out, td = env.step_and_maybe_reset(td)
+        outs.append((out["next"].clone(), td.exclude("action").clone()))
+    return outs
+
+
+def test_masked_resets_match_row_resets(lib):
+    """The accelerator's reset path (every env computed, kept where masked) gives the numbers
+    of the CPU's (only the reset envs computed)."""
+    envs = [_env(lib), _env(lib)]
+    envs[1].task.masked_resets = True
+    a, b = (_rollout_outputs(e, 20) for e in envs)
+    assert sum(int(nxt["done"].sum()) for nxt, _ in a) > 0
+    for (nxt_a, reset_a), (nxt_b, reset_b) in zip(a, b, strict=True):
+        torch.testing.assert_close(nxt_b.to_dict(), nxt_a.to_dict(), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(reset_b.to_dict(), reset_a.to_dict(), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_task_matches_eager(lib):
+    """``EnvCfg(compile_task=True)``: the same numbers as the eager task over 20 steps with
+    partial resets, within float32 rounding (fused kernels reorder sums)."""
+
+    def make(compile_task):
+        return HumanoidEnv(
+            TrackingTask(lib),
+            EnvCfg(num_envs=2, backend_kwargs={"num_threads": 1}, compile_task=compile_task),
+        )
+
+    eager, compiled = make(False), make(True)
+    assert compiled.task.compiled and not eager.task.compiled
+    a, b = _rollout_outputs(eager, 20), _rollout_outputs(compiled, 20)
+    assert sum(int(nxt["done"].sum()) for nxt, _ in a) > 0  # the masked reset path ran
+    for (nxt_a, reset_a), (nxt_b, reset_b) in zip(a, b, strict=True):
+        torch.testing.assert_close(nxt_b.to_dict(), nxt_a.to_dict(), atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(reset_b.to_dict(), reset_a.to_dict(), atol=1e-4, rtol=1e-4)

@@ -87,8 +87,16 @@ def _cached(skeleton: Skeleton, dtype: torch.dtype, device: str) -> SkeletonTens
     return SkeletonTensors(skeleton, dtype=dtype, device=torch.device(device))
 
 
-def skeleton_tensors(skeleton: Skeleton | None, like: torch.Tensor) -> SkeletonTensors:
-    """The cached :class:`SkeletonTensors` for ``skeleton`` on ``like``'s device and dtype."""
+def skeleton_tensors(
+    skeleton: Skeleton | SkeletonTensors | None, like: torch.Tensor
+) -> SkeletonTensors:
+    """The cached :class:`SkeletonTensors` for ``skeleton`` on ``like``'s device and dtype.
+
+    A :class:`SkeletonTensors` is returned as it is (it must be on ``like``'s device and dtype):
+    what code traced by ``torch.compile`` passes, since the cache lookup cannot be traced.
+    """
+    if isinstance(skeleton, SkeletonTensors):
+        return skeleton
     return _cached(skeleton or default_skeleton(), like.dtype, str(like.device))
 
 
@@ -102,7 +110,9 @@ def local_rot_from_dof(root_rot: torch.Tensor, dof_pos: torch.Tensor) -> torch.T
 
 
 def forward_kinematics(
-    root_pos: torch.Tensor, local_rot: torch.Tensor, skeleton: Skeleton | None = None
+    root_pos: torch.Tensor,
+    local_rot: torch.Tensor,
+    skeleton: Skeleton | SkeletonTensors | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """World body positions and rotations.
 
@@ -131,7 +141,7 @@ def velocity_kinematics(
     root_lin_vel: torch.Tensor,
     root_ang_vel: torch.Tensor,
     dof_vel: torch.Tensor,
-    skeleton: Skeleton | None = None,
+    skeleton: Skeleton | SkeletonTensors | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """World linear and angular velocities of every body origin (as MuJoCo's body velocities).
 
@@ -145,17 +155,13 @@ def velocity_kinematics(
     """
     st = skeleton_tensors(skeleton, body_pos)
     a = dof_pos.reshape(*dof_pos.shape[:-1], -1, 3)
-    r = dof_vel.reshape(*dof_vel.shape[:-1], -1, 3)
-    zero = torch.zeros_like(a[..., 0])
-    # hinge axes of every joint in its parent's frame: x, Rx(a) y, Rx(a) Ry(b) z
-    qx = euler_xyz_to_quat(torch.stack((a[..., 0], zero, zero), -1))
-    qxy = euler_xyz_to_quat(torch.stack((a[..., 0], a[..., 1], zero), -1))
-    ey = torch.zeros_like(a)
-    ey[..., 1] = 1.0
-    ez = torch.zeros_like(a)
-    ez[..., 2] = 1.0
-    w_rel = quat_apply(qx, ey) * r[..., 1:2] + quat_apply(qxy, ez) * r[..., 2:3]
-    w_rel[..., 0] = w_rel[..., 0] + r[..., 0]
+    r0, r1, r2 = dof_vel.reshape(*dof_vel.shape[:-1], -1, 3).unbind(-1)
+    cos, sin = torch.cos(a[..., :2]), torch.sin(a[..., :2])
+    ca, cb = cos.unbind(-1)
+    sa, sb = sin.unbind(-1)
+    # hinge axes of every joint in its parent's frame: x, Rx(a) y = (0, ca, sa) and
+    # Rx(a) Ry(b) z = (sb, -sa cb, ca cb), weighted by the hinge rates
+    w_rel = torch.stack((r0 + r2 * sb, r1 * ca - r2 * (sa * cb), r1 * sa + r2 * (ca * cb)), -1)
     # world angular velocity of each joint relative to its parent, summed over ancestors
     dw = quat_apply(body_rot[..., st.parent_ids, :], w_rel)  # (..., B-1, 3)
     ang = root_ang_vel[..., None, :] + torch.einsum("jk,...kc->...jc", st.ancestors, dw)
@@ -226,7 +232,9 @@ def state_from_qpos(qpos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tor
 
 
 def foot_points(
-    body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None
+    body_pos: torch.Tensor,
+    body_rot: torch.Tensor,
+    skeleton: Skeleton | SkeletonTensors | None = None,
 ) -> torch.Tensor:
     """World positions of the 8 corners of each foot box ``(..., 4, 8, 3)``.
 
@@ -242,7 +250,9 @@ def foot_points(
 
 
 def lowest_foot_height(
-    body_pos: torch.Tensor, body_rot: torch.Tensor, skeleton: Skeleton | None = None
+    body_pos: torch.Tensor,
+    body_rot: torch.Tensor,
+    skeleton: Skeleton | SkeletonTensors | None = None,
 ) -> torch.Tensor:
     """Height of the lowest corner of each foot box ``(..., 4)`` (L_Ankle, L_Toe, R_Ankle, R_Toe)."""
     return foot_points(body_pos, body_rot, skeleton)[..., 2].amin(-1)

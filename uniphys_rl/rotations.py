@@ -223,10 +223,10 @@ def sixd_to_quat(d6: torch.Tensor) -> torch.Tensor:
 
 def _axis_quat(angle: torch.Tensor, axis: int) -> torch.Tensor:
     half = 0.5 * angle
-    q = torch.zeros(*angle.shape, 4, dtype=angle.dtype, device=angle.device)
-    q[..., 0] = torch.cos(half)
-    q[..., 1 + axis] = torch.sin(half)
-    return q
+    zero = torch.zeros_like(half)
+    parts = [torch.cos(half), zero, zero, zero]
+    parts[1 + axis] = torch.sin(half)
+    return torch.stack(parts, dim=-1)
 
 
 def euler_xyz_to_quat(euler: torch.Tensor) -> torch.Tensor:
@@ -235,8 +235,13 @@ def euler_xyz_to_quat(euler: torch.Tensor) -> torch.Tensor:
     ``q = qx(a) * qy(b) * qz(c)``: the rotation of a MuJoCo body whose three hinges on its
     x, y and z axes (declared in that order) are at ``(a, b, c)``.
     """
-    a, b, c = euler.unbind(-1)
-    return quat_mul(quat_mul(_axis_quat(a, 0), _axis_quat(b, 1)), _axis_quat(c, 2))
+    half = 0.5 * euler
+    ca, cb, cc = torch.cos(half).unbind(-1)
+    sa, sb, sc = torch.sin(half).unbind(-1)
+    # qx(a) * qy(b) * qz(c) with the zero terms of the two Hamilton products left out: the
+    # same products and sums, so bitwise the same as composing the axis quaternions
+    w, x, y, z = ca * cb, sa * cb, ca * sb, sa * sb
+    return torch.stack((w * cc - z * sc, x * cc + y * sc, y * cc - x * sc, w * sc + z * cc), -1)
 
 
 def euler_xyz_to_matrix(euler: torch.Tensor) -> torch.Tensor:

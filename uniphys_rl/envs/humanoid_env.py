@@ -63,6 +63,10 @@ class EnvCfg:
         knee_scale: PD action scale of knee flexion (rad per unit action); pi for all other hinges.
         backend_kwargs: options for the backend (``num_threads``; ``nconmax``, ``njmax``...).
         observe_sim_state: also write the world-frame simulator state under ``"sim"``.
+        compile_task: run the task's pure tensor functions (reference query, observations,
+            reward, termination, metrics; :meth:`Task.compile`) through ``torch.compile``: fused
+            kernels, far fewer launches on a GPU. Compiles on the first steps (tens of seconds
+            on a CPU), once per ``num_envs``.
     """
 
     num_envs: int = 2
@@ -73,6 +77,7 @@ class EnvCfg:
     knee_scale: float = 5.0
     backend_kwargs: dict = field(default_factory=dict)
     observe_sim_state: bool = False
+    compile_task: bool = False
 
 
 def _zero_rows(tensors: dict[str, torch.Tensor], rows: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -81,6 +86,21 @@ def _zero_rows(tensors: dict[str, torch.Tensor], rows: torch.Tensor) -> dict[str
         k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), torch.zeros_like(v), v)
         for k, v in tensors.items()
     }
+
+
+def _zero_diverged(
+    obs: dict[str, torch.Tensor],
+    reward: torch.Tensor,
+    terms: dict[str, torch.Tensor],
+    bad: torch.Tensor,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
+    """Observations, ``reward (N,)`` and reward terms with the envs where ``bad (N,)`` is true
+    set to zero."""
+    return (
+        _zero_rows(obs, bad),
+        torch.where(bad, torch.zeros_like(reward), reward),
+        _zero_rows(terms, bad),
+    )
 
 
 def pd_action_map(
@@ -116,12 +136,33 @@ class HumanoidEnv(EnvBase):
         self.control_dt = self.sim.control_dt
         self.task = task
         task.bind(cfg.num_envs, device, self.control_dt)
+        if cfg.compile_task:
+            task.compile()
         self.pd_offset, self.pd_scale = pd_action_map(self.skeleton, cfg.knee_scale, device)
         self.step_count = torch.zeros(cfg.num_envs, dtype=torch.long, device=device)
         self._nonfinite_count = torch.zeros((), dtype=torch.long, device=device)
         self._rng = torch.Generator(device=device)
         self._rng.manual_seed(0)
         self._make_specs()
+        # what a reset reports besides observations (cloned per reset)
+        zeros = torch.zeros(cfg.num_envs, 1, dtype=torch.bool, device=device)
+        self._reset_flags = TensorDict(
+            {
+                "done": zeros,
+                "terminated": zeros.clone(),
+                "truncated": zeros.clone(),
+                "nonfinite": torch.zeros(cfg.num_envs, dtype=torch.bool, device=device),
+                "metrics": self.observation_spec["metrics"].zero(),
+                "reward_terms": self.observation_spec["reward_terms"].zero(),
+            },
+            batch_size=self.batch_size,
+            device=device,
+        )
+        self._zero_diverged = (
+            torch.compile(_zero_diverged, fullgraph=True, dynamic=False)
+            if cfg.compile_task
+            else _zero_diverged
+        )
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -202,18 +243,8 @@ class HumanoidEnv(EnvBase):
         state = self._state()
         out = self.task.observe(state)
         out.update(self._sim_obs(state))
-        zeros = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
         td = TensorDict(out, batch_size=self.batch_size, device=self.device)
-        td.update(
-            {
-                "done": zeros,
-                "terminated": zeros.clone(),
-                "truncated": zeros.clone(),
-                "nonfinite": torch.zeros(n, dtype=torch.bool, device=self.device),
-                "metrics": self.observation_spec["metrics"].zero(),
-                "reward_terms": self.observation_spec["reward_terms"].zero(),
-            }
-        )
+        td.update(self._reset_flags.clone())
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -231,12 +262,13 @@ class HumanoidEnv(EnvBase):
         ) & ~terminated
         metrics = self.task.metrics(state)
         obs = self.task.observe(state)
-        # a diverged env must not poison the batch: zero its numbers, terminate it
-        obs = _zero_rows(obs, bad)
-        reward = torch.where(bad, torch.zeros_like(reward), reward)
-        terms = _zero_rows(terms, bad)
+        # a diverged env must not poison the batch: zero its numbers, terminate it (on the CPU
+        # only if one diverged: the check is free there, a host sync on an accelerator)
+        any_bad = self.device.type != "cpu" or bool(bad.any())
+        if any_bad:
+            obs, reward, terms = self._zero_diverged(obs, reward, terms, bad)
         self._nonfinite_count += bad.sum()
-        obs.update(self._sim_obs(state, bad))
+        obs.update(self._sim_obs(state, bad if any_bad else None))
         td = TensorDict(obs, batch_size=self.batch_size, device=self.device)
         td.update(
             {

@@ -76,9 +76,10 @@ def run_training(
             from .checkpoint import load_checkpoint
 
             saved = load_checkpoint(args.resume, kind).get("config")
-            if saved is None:
-                raise CheckpointError(f"{args.resume}: has no config; pass --recipe")
-            cfg = config_lib.from_dict(cfg_cls, saved, overrides, where=str(args.resume))
+            if saved is None:  # not a run's checkpoint: the trainer's checks will say why
+                cfg = config_lib.load(cfg_cls, default_recipe, overrides)
+            else:
+                cfg = config_lib.from_dict(cfg_cls, saved, overrides, where=str(args.resume))
         else:
             cfg = config_lib.load(cfg_cls, args.recipe or default_recipe, overrides)
         logger = None

@@ -39,6 +39,7 @@ from ..kinematics import (
     lowest_foot_height,
     qpos_from_state,
     qvel_from_state,
+    skeleton_tensors,
     velocity_kinematics,
 )
 from ..rotations import quat_apply, quat_from_yaw, quat_mul, slerp
@@ -86,6 +87,8 @@ class MotionLib:
         )
         self.durations = (self.lengths - 1).float() / self.fps
         self.weights = torch.ones(len(clips), device=self.device)
+        # resolved once: queries traced by torch.compile cannot look the cache up themselves
+        self.skeleton_tensors = skeleton_tensors(self.skeleton, self.durations)
 
     # ----------------------------------------------------------------------------- building
     @classmethod
@@ -288,6 +291,18 @@ class MotionLib:
             ``foot_height (n,4)`` (lowest point of L_Ankle, L_Toe, R_Ankle, R_Toe geoms),
             ``qpos (n,76)`` and ``qvel (n,75)`` ready for MuJoCo.
         """
+        fr = self.query(motion_ids, times, heading, offset)
+        return TensorDict(fr, batch_size=[motion_ids.shape[0]], device=self.device)
+
+    def query(
+        self,
+        motion_ids: torch.Tensor,
+        times: torch.Tensor,
+        heading: torch.Tensor | None = None,
+        offset: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`get_state` as a plain dict ``{key: (n, ...)}``: tensor ops only, so that it can
+        be traced by ``torch.compile`` (``fullgraph=True``) inside a task's step functions."""
         fr = self.get_frames(motion_ids, times)
         if heading is not None:
             q = quat_from_yaw(heading.to(self.device, torch.float32))
@@ -297,8 +312,9 @@ class MotionLib:
             fr["root_ang_vel"] = quat_apply(q, fr["root_ang_vel"])
         if offset is not None:
             fr["root_pos"] = fr["root_pos"] + offset.to(self.device, torch.float32)
+        st = self.skeleton_tensors
         body_pos, body_rot = forward_kinematics(
-            fr["root_pos"], local_rot_from_dof(fr["root_rot"], fr["dof_pos"]), self.skeleton
+            fr["root_pos"], local_rot_from_dof(fr["root_rot"], fr["dof_pos"]), st
         )
         lin, ang = velocity_kinematics(
             body_pos,
@@ -307,20 +323,20 @@ class MotionLib:
             fr["root_lin_vel"],
             fr["root_ang_vel"],
             fr["dof_vel"],
-            self.skeleton,
+            st,
         )
         fr.update(
             body_pos=body_pos,
             body_rot=body_rot,
             body_lin_vel=lin,
             body_ang_vel=ang,
-            foot_height=lowest_foot_height(body_pos, body_rot, self.skeleton),
+            foot_height=lowest_foot_height(body_pos, body_rot, st),
             qpos=qpos_from_state(fr["root_pos"], fr["root_rot"], fr["dof_pos"]),
             qvel=qvel_from_state(
                 fr["root_rot"], fr["root_lin_vel"], fr["root_ang_vel"], fr["dof_vel"]
             ),
         )
-        return TensorDict(fr, batch_size=[motion_ids.shape[0]], device=self.device)
+        return fr
 
     def __repr__(self) -> str:
         return (

@@ -51,6 +51,12 @@ class Task(abc.ABC):
         self.device = device
         self.control_dt = control_dt
 
+    def compile(self, **kwargs) -> None:
+        """Run the task's pure tensor functions through ``torch.compile`` from now on
+        (``EnvCfg.compile_task``); ``kwargs`` go to ``torch.compile``. Default: nothing to
+        compile, the task runs eagerly."""
+        return None
+
     @abc.abstractmethod
     def observation_shapes(self) -> dict[str, tuple[int, ...]]:
         """Per-env shapes of the float32 observation keys this task writes."""

@@ -6,6 +6,10 @@ residual tracker adds its output to). Reward: four exp-kernel terms on the refer
 penalty. Terminated: any non-foot body farther than ``termination_distance_m`` from its reference,
 or the mean body error above ``success_threshold_m``. Truncated: the clip ended.
 
+The maths are pure tensor functions (``tracking_observations``, ``tracking_reward``,
+``tracking_termination``, ``tracking_metrics``, the reference query); with
+``EnvCfg(compile_task=True)`` they run through ``torch.compile`` (:meth:`TrackingTask.compile`).
+
 Metrics (``"metrics"`` entry of the env's TensorDict): per-body error (m), global / local
 MPJPE (mm), mean and running-max mean body error (m), foot contact, floating (mm), jerk
 (m/s³), and per finished clip the PHC success flag (mean body error never above 0.5 m).
@@ -26,10 +30,11 @@ import math
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 
 from ..character.skeleton import FOOT_BODIES, NUM_BODIES, NUM_DOFS
-from ..kinematics import lowest_foot_height, skeleton_tensors
+from ..kinematics import SkeletonTensors, lowest_foot_height
 from ..motion.library import MotionLib
 from .base import SimState, Task
 from .observations import PROPRIO_DIM, goal_dim, proprioception, tracking_goal
@@ -45,7 +50,14 @@ from .rewards import (
     tracking_reward_terms,
 )
 
-__all__ = ["TrackingCfg", "TrackingTask"]
+__all__ = [
+    "TrackingCfg",
+    "TrackingTask",
+    "tracking_observations",
+    "tracking_reward",
+    "tracking_termination",
+    "tracking_metrics",
+]
 
 _STATE_KEYS = (
     "body_pos",
@@ -56,6 +68,7 @@ _STATE_KEYS = (
     "qpos",
     "qvel",
 )
+_BODY_KEYS = ("body_pos", "body_rot", "body_lin_vel", "body_ang_vel")
 
 
 @dataclass(frozen=True)
@@ -83,21 +96,185 @@ class TrackingCfg:
     power_free_steps: int = 3
 
 
+# ---------------------------------------------------------------------------- pure step functions
+# The task's tensor maths, as functions of tensors (and frozen configs) only: what
+# ``TrackingTask.compile`` runs through ``torch.compile``. ``sim`` and ``ref`` are
+# ``{key: (N, ...)}`` dicts with the body states of :data:`_BODY_KEYS` (``ref``: also
+# ``foot_height (N, 4)``, ``qpos (N, 76)``, ``qvel (N, 75)``).
+
+
+def _bodies(d: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    return tuple(d[k] for k in _BODY_KEYS)
+
+
+def tracking_observations(
+    sim: dict[str, torch.Tensor], ref_next: dict[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
+    """``"proprio" (N, 358)``, ``"goal" (N, 576)`` and ``"ref_dof" (N, 69)`` (a copy)."""
+    return {
+        "proprio": proprioception(*_bodies(sim)),
+        "goal": tracking_goal(*_bodies(sim), *_bodies(ref_next)),
+        # a copy: partial resets write the reference in place, and a view would change the
+        # observation the policy already acted on
+        "ref_dof": ref_next["qpos"][:, 7:].clone(),
+    }
+
+
+def tracking_reward(
+    sim: dict[str, torch.Tensor],
+    ref: dict[str, torch.Tensor],
+    actuator_force: torch.Tensor,
+    dof_vel: torch.Tensor,
+    step: torch.Tensor,
+    cfg: TrackingCfg,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """``reward (N,)`` and its terms ``{name: (N,)}``: the four tracking kernels and the power
+    penalty (zero in the first ``cfg.power_free_steps`` steps of an episode)."""
+    terms = tracking_reward_terms(*_bodies(sim), *_bodies(ref), cfg.reward)
+    pen = -cfg.reward.w_power * power(actuator_force, dof_vel)
+    terms["power_penalty"] = torch.where(step <= cfg.power_free_steps, torch.zeros_like(pen), pen)
+    total = sum(terms.values())
+    if cfg.reward.min_total is not None:
+        total = total.clamp_min(cfg.reward.min_total)
+    return total, terms
+
+
+def tracking_termination(
+    body_pos: torch.Tensor,
+    ref_pos: torch.Tensor,
+    max_err: torch.Tensor,
+    non_foot_ids: torch.Tensor,
+    cfg: TrackingCfg,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``terminated (N,)`` bool and the running max of the mean body error ``(N,)`` (m)."""
+    mean_err = body_pos_error(body_pos, ref_pos).mean(-1)
+    max_err = torch.maximum(max_err, mean_err)
+    out = mean_err > cfg.success_threshold_m
+    if cfg.termination_distance_m is not None:
+        out = out | tracking_fail(body_pos, ref_pos, non_foot_ids, cfg.termination_distance_m)
+    return out, max_err
+
+
+def _clip_finished(time: torch.Tensor, duration: torch.Tensor, dt: float) -> torch.Tensor:
+    # the next goal frame would lie past the clip's end
+    return time + dt > duration + 1e-6
+
+
+def tracking_metrics(
+    body_pos: torch.Tensor,
+    body_rot: torch.Tensor,
+    floor_contact: torch.Tensor,
+    ref: dict[str, torch.Tensor],
+    pos_hist: torch.Tensor,
+    max_err: torch.Tensor,
+    time: torch.Tensor,
+    duration: torch.Tensor,
+    foot_ids: torch.Tensor,
+    skeleton: SkeletonTensors,
+    cfg: TrackingCfg,
+    dt: float,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """The metrics of :meth:`TrackingTask.metric_shapes` (but ``motion_id`` / ``motion_time_s``)
+    and the new body position history ``(4, N, B, 3)`` (``pos_hist`` shifted by one step)."""
+    pos_hist = torch.cat((pos_hist[1:], body_pos[None]), 0)
+    ref_pos = ref["body_pos"]
+    err = body_pos_error(body_pos, ref_pos)
+    sim_feet = lowest_foot_height(body_pos, body_rot, skeleton)
+    contact_ref = ref["foot_height"] < cfg.contact_height_m
+    finished = _clip_finished(time, duration, dt)
+    metrics = {
+        "body_pos_error_m": err,
+        "mpjpe_global_mm": mpjpe_global(body_pos, ref_pos),
+        "mpjpe_local_mm": mpjpe_local(body_pos, ref_pos),
+        "mean_body_error_m": err.mean(-1),
+        "max_mean_body_error_m": max_err,
+        "foot_contact": floor_contact[:, foot_ids],
+        "floating_mm": 1000.0 * floating_height(sim_feet, contact_ref),
+        "jerk": jerk(pos_hist, dt),
+        "clip_finished": finished,
+        "tracking_success": finished & (max_err <= cfg.success_threshold_m),
+    }
+    return metrics, pos_hist
+
+
+def _episode_start(
+    lib: MotionLib, ids: torch.Tensor, t0: torch.Tensor, yaw: torch.Tensor, dt: float
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor]:
+    """The reference at ``t0`` and one step later for new episodes ``(k,)``, both moved so that
+    the start root lies above the world origin, and that offset ``(k, 3)``: one batched query."""
+    k = ids.shape[0]
+    both = lib.query(torch.cat((ids, ids)), torch.cat((t0, t0 + dt)), torch.cat((yaw, yaw)))
+    off = F.pad(-both["qpos"][:k, :2], (0, 1))  # z stays
+    off2 = torch.cat((off, off))
+    both["body_pos"] = both["body_pos"] + off2[:, None]
+    both["qpos"] = torch.cat((both["qpos"][:, :3] + off2, both["qpos"][:, 3:]), -1)
+    start = {key: both[key][:k] for key in _STATE_KEYS}
+    nxt = {key: both[key][k:] for key in _STATE_KEYS}
+    return start, nxt, off
+
+
+def _where_rows(mask: torch.Tensor, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+    return torch.where(mask.view(-1, *[1] * (new.dim() - 1)), new, old)
+
+
+def _masked_episode_start(
+    lib: MotionLib,
+    mask: torch.Tensor,
+    ids: torch.Tensor,
+    t0: torch.Tensor,
+    yaw: torch.Tensor,
+    ref: dict[str, torch.Tensor],
+    ref_next: dict[str, torch.Tensor],
+    offset: torch.Tensor,
+    pos_hist: torch.Tensor,
+    dt: float,
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """:func:`_episode_start` for every env, kept where ``mask (N,)`` is true: new ``ref``,
+    ``ref_next``, ``offset`` and ``pos_hist`` (fixed shapes, no host sync)."""
+    start, nxt, off = _episode_start(lib, ids, t0, yaw, dt)
+    ref = {k: _where_rows(mask, start[k], ref[k]) for k in _STATE_KEYS}
+    ref_next = {k: _where_rows(mask, nxt[k], ref_next[k]) for k in _STATE_KEYS}
+    pos_hist = torch.where(mask[None, :, None, None], ref["body_pos"][None], pos_hist)
+    # contiguous as the history the metrics build: one compiled graph for both layouts
+    pos_hist = pos_hist.contiguous()
+    return ref, ref_next, _where_rows(mask, off, offset), pos_hist
+
+
 class TrackingTask(Task):
-    """Track clips of ``motion_lib``; clips are drawn with the library's sampling weights."""
+    """Track clips of ``motion_lib``; clips are drawn with the library's sampling weights.
+
+    ``ref`` / ``ref_next``: the reference now and one control step ahead, TensorDicts ``[N]``
+    of :data:`_STATE_KEYS` (views of the task's tensors: a partial reset may write them in place
+    or replace them; clone what must outlive a reset).
+
+    ``masked_resets``: a reset recomputes the reference of every env and keeps it where the
+    reset mask is true (fixed shapes, no host sync: the default on accelerators and once
+    compiled); else only the reset envs are computed (``mask.nonzero()``, eager on the CPU).
+    """
 
     def __init__(self, motion_lib: MotionLib, cfg: TrackingCfg = TrackingCfg()):
         self.lib = motion_lib
         self.cfg = cfg
         self._forced_ids: torch.Tensor | None = None
         self._forced_times: torch.Tensor | None = None
+        self.compiled = False
+        self.masked_resets = False
+        self._fns = {
+            "query": self._query,
+            "observations": tracking_observations,
+            "reward": tracking_reward,
+            "termination": tracking_termination,
+            "metrics": tracking_metrics,
+            "masked_start": _masked_episode_start,
+        }
 
     def bind(self, num_envs, device, control_dt):
         super().bind(num_envs, device, control_dt)
         if self.lib.device != device:
             self.lib = self.lib.to(device)
+        self.masked_resets = self.compiled or device.type != "cpu"
         n = num_envs
-        st = skeleton_tensors(self.lib.skeleton, torch.zeros(1, device=device))
+        st = self.lib.skeleton_tensors
         foot = set(st.foot_ids)
         self.foot_ids = torch.tensor(st.foot_ids, device=device)
         self.non_foot_ids = torch.tensor(
@@ -109,8 +286,29 @@ class TrackingTask(Task):
         self.offset = torch.zeros(n, 3, device=device)
         self.max_err = torch.zeros(n, device=device)
         self.pos_hist = torch.zeros(4, n, NUM_BODIES, 3, device=device)
-        self.ref = self._query(self.time)
-        self.ref_next = self.ref.clone()  # written in place by partial resets: no aliasing
+        self._ref = self._query(self.motion_ids, self.time, self.heading, self.offset)
+        # its own tensors: partial resets write in place, ref and ref_next must not alias
+        self._ref_next = {k: v.clone() for k, v in self._ref.items()}
+
+    def compile(self, **kwargs) -> None:
+        """Run the reference query, observations, reward, termination, metrics and the masked
+        reset through ``torch.compile`` (``fullgraph=True, dynamic=False`` unless ``kwargs``
+        say otherwise). Each graph compiles on first use, once per ``num_envs``; resets then
+        always take the masked full-batch path (fixed shapes)."""
+        opts = {"fullgraph": True, "dynamic": False, **kwargs}
+        self._fns = {k: torch.compile(f, **opts) for k, f in self._fns.items()}
+        self.compiled = self.masked_resets = True
+
+    # ------------------------------------------------------------------ reference
+    @property
+    def ref(self) -> TensorDict:
+        """The reference now, ``[N]``: what the reward, termination and metrics compare with."""
+        return TensorDict(self._ref, batch_size=[self.num_envs], device=self.device)
+
+    @property
+    def ref_next(self) -> TensorDict:
+        """The reference one control step ahead, ``[N]``: what the goal observation shows."""
+        return TensorDict(self._ref_next, batch_size=[self.num_envs], device=self.device)
 
     # ------------------------------------------------------------------ spec
     def observation_shapes(self):
@@ -165,9 +363,9 @@ class TrackingTask(Task):
                 raise ValueError("start_times must lie in [0, clip duration - one control step]")
             self._forced_times = t
 
-    def _query(self, times: torch.Tensor) -> TensorDict:
-        st = self.lib.get_state(self.motion_ids, times, heading=self.heading, offset=self.offset)
-        return st.select(*_STATE_KEYS)
+    def _query(self, motion_ids, times, heading, offset) -> dict[str, torch.Tensor]:
+        st = self.lib.query(motion_ids, times, heading=heading, offset=offset)
+        return {k: st[k] for k in _STATE_KEYS}
 
     def reset(self, mask, generator):
         n, dev = self.num_envs, self.device
@@ -190,108 +388,86 @@ class TrackingTask(Task):
         self.time = torch.where(mask, t0, self.time)
         self.heading = torch.where(mask, yaw, self.heading)
         self.max_err = torch.where(mask, torch.zeros_like(self.max_err), self.max_err)
-        # rows to recompute: only the reset envs on the CPU; all of them (masked, no host sync)
-        # on an accelerator
-        rows = mask.nonzero().squeeze(-1) if dev.type == "cpu" else torch.arange(n, device=dev)
+        if self.masked_resets:
+            self._ref, self._ref_next, self.offset, self.pos_hist = self._fns["masked_start"](
+                self.lib,
+                mask,
+                self.motion_ids,
+                self.time,
+                self.heading,
+                self._ref,
+                self._ref_next,
+                self.offset,
+                self.pos_hist,
+                self.control_dt,
+            )
+            return self._ref["qpos"], self._ref["qvel"]
+        # only the reset envs, written in place
+        rows = mask.nonzero().squeeze(-1)
         if rows.numel() == 0:
-            return self.ref["qpos"], self.ref["qvel"]
-        keep = mask[rows]
-        ids_r, t_r, yaw_r = self.motion_ids[rows], self.time[rows], self.heading[rows]
-        start = self.lib.get_state(ids_r, t_r, heading=yaw_r).select(*_STATE_KEYS)
-        # place each new episode's start root above the world origin
-        off = torch.zeros(rows.numel(), 3, device=dev)
-        off[:, :2] = -start["qpos"][:, :2]
-        start["body_pos"] = start["body_pos"] + off[:, None]
-        start["qpos"] = torch.cat((start["qpos"][:, :3] + off, start["qpos"][:, 3:]), -1)
-        nxt = self.lib.get_state(ids_r, t_r + self.control_dt, heading=yaw_r, offset=off)
-
-        def merge(new, old):
-            return torch.where(keep.view(-1, *[1] * (new.dim() - 1)), new, old)
-
-        self.offset[rows] = merge(off, self.offset[rows])
-        self.ref[rows] = start.apply(merge, self.ref[rows])
-        self.ref_next[rows] = nxt.select(*_STATE_KEYS).apply(merge, self.ref_next[rows])
-        pos = self.ref["body_pos"]
-        self.pos_hist = torch.where(
-            mask[None, :, None, None], pos.expand(4, *pos.shape), self.pos_hist
+            return self._ref["qpos"], self._ref["qvel"]
+        start, nxt, off = _episode_start(
+            self.lib, self.motion_ids[rows], self.time[rows], self.heading[rows], self.control_dt
         )
-        return self.ref["qpos"], self.ref["qvel"]
+        self.offset[rows] = off
+        for k in _STATE_KEYS:
+            self._ref[k][rows] = start[k]
+            self._ref_next[k][rows] = nxt[k]
+        self.pos_hist[:, rows] = start["body_pos"]
+        return self._ref["qpos"], self._ref["qvel"]
 
     def after_step(self):
         self.time = self.time + self.control_dt
-        self.ref = self.ref_next
-        self.ref_next = self._query(self.time + self.control_dt)
+        self._ref = self._ref_next
+        self._ref_next = self._fns["query"](
+            self.motion_ids, self.time + self.control_dt, self.heading, self.offset
+        )
 
     # ------------------------------------------------------------------ terms
     @staticmethod
-    def _sim_and_ref(state: SimState, ref: TensorDict) -> tuple[torch.Tensor, ...]:
-        """Simulated then reference body pos / rot / lin vel / ang vel, as the terms take them."""
-        keys = ("body_pos", "body_rot", "body_lin_vel", "body_ang_vel")
-        return tuple(getattr(state, k) for k in keys) + tuple(ref[k] for k in keys)
+    def _sim(state: SimState) -> dict[str, torch.Tensor]:
+        return {k: getattr(state, k) for k in _BODY_KEYS}
 
     def observe(self, state: SimState):
-        return {
-            "proprio": proprioception(
-                state.body_pos, state.body_rot, state.body_lin_vel, state.body_ang_vel
-            ),
-            "goal": tracking_goal(*self._sim_and_ref(state, self.ref_next)),
-            # a copy: partial resets write ref_next in place, and a view would change the
-            # observation the policy already acted on
-            "ref_dof": self.ref_next["qpos"][:, 7:].clone(),
-        }
+        return self._fns["observations"](self._sim(state), self._ref_next)
 
     def reward(self, state: SimState):
-        terms = tracking_reward_terms(*self._sim_and_ref(state, self.ref), self.cfg.reward)
-        pen = -self.cfg.reward.w_power * power(state.actuator_force, state.dof_vel)
-        terms["power_penalty"] = torch.where(
-            state.step <= self.cfg.power_free_steps, torch.zeros_like(pen), pen
+        return self._fns["reward"](
+            self._sim(state),
+            self._ref,
+            state.actuator_force,
+            state.dof_vel,
+            state.step,
+            self.cfg,
         )
-        total = sum(terms.values())
-        if self.cfg.reward.min_total is not None:
-            total = total.clamp_min(self.cfg.reward.min_total)
-        return total, terms
-
-    def _mean_err(self, state: SimState) -> torch.Tensor:
-        return body_pos_error(state.body_pos, self.ref["body_pos"]).mean(-1)
 
     def terminated(self, state: SimState):
-        mean_err = self._mean_err(state)
-        self.max_err = torch.maximum(self.max_err, mean_err)
-        out = mean_err > self.cfg.success_threshold_m
-        if self.cfg.termination_distance_m is not None:
-            out = out | tracking_fail(
-                state.body_pos,
-                self.ref["body_pos"],
-                self.non_foot_ids,
-                self.cfg.termination_distance_m,
-            )
+        out, self.max_err = self._fns["termination"](
+            state.body_pos, self._ref["body_pos"], self.max_err, self.non_foot_ids, self.cfg
+        )
         return out
 
     def truncated(self, state: SimState):
-        # the next goal frame would lie past the clip's end
-        return self.time + self.control_dt > self.lib.durations[self.motion_ids] + 1e-6
+        return _clip_finished(self.time, self.lib.durations[self.motion_ids], self.control_dt)
 
     def metrics(self, state: SimState):
-        ref = self.ref
-        self.pos_hist = torch.cat((self.pos_hist[1:], state.body_pos[None]), 0)
-        err = body_pos_error(state.body_pos, ref["body_pos"])
-        sim_feet = lowest_foot_height(state.body_pos, state.body_rot, self.lib.skeleton)
-        contact_ref = ref["foot_height"] < self.cfg.contact_height_m
-        finished = self.truncated(state)
-        return {
-            "body_pos_error_m": err,
-            "mpjpe_global_mm": mpjpe_global(state.body_pos, ref["body_pos"]),
-            "mpjpe_local_mm": mpjpe_local(state.body_pos, ref["body_pos"]),
-            "mean_body_error_m": err.mean(-1),
-            "max_mean_body_error_m": self.max_err,
-            "foot_contact": state.floor_contact[:, self.foot_ids],
-            "floating_mm": 1000.0 * floating_height(sim_feet, contact_ref),
-            "jerk": jerk(self.pos_hist, self.control_dt),
-            "clip_finished": finished,
-            "tracking_success": finished & (self.max_err <= self.cfg.success_threshold_m),
-            "motion_id": self.motion_ids,
-            "motion_time_s": self.time,
-        }
+        metrics, self.pos_hist = self._fns["metrics"](
+            state.body_pos,
+            state.body_rot,
+            state.floor_contact,
+            self._ref,
+            self.pos_hist,
+            self.max_err,
+            self.time,
+            self.lib.durations[self.motion_ids],
+            self.foot_ids,
+            self.lib.skeleton_tensors,
+            self.cfg,
+            self.control_dt,
+        )
+        metrics["motion_id"] = self.motion_ids
+        metrics["motion_time_s"] = self.time
+        return metrics
 
     def reference_qpos(self):
-        return self.ref["qpos"]
+        return self._ref["qpos"]
