@@ -19,6 +19,7 @@ __all__ = [
     "CheckpointError",
     "save_checkpoint",
     "load_checkpoint",
+    "restore_run",
     "half_state_dict",
     "float_state_dict",
 ]
@@ -74,6 +75,20 @@ def load_checkpoint(
                 f"{path}: made for {k} = {have[k]!r}, but this setup has {want!r}"
             )
     return ckpt
+
+
+def restore_run(model, optim, ckpt: dict) -> tuple[int, int]:
+    """Load a run checkpoint's ``"model"`` and ``"optim"`` into ``model`` / ``optim``; returns its
+    ``(iteration, frames)``. Another network than the checkpoint's is a :class:`CheckpointError`."""
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise CheckpointError(
+            "the checkpoint's network does not match this run's config (resume with its own "
+            f"config: leave out --recipe, or pass the run's config.yaml): {str(e)[:300]}"
+        ) from None
+    optim.load_state_dict(ckpt["optim"])
+    return int(ckpt["iteration"]), int(ckpt["frames"])
 
 
 def half_state_dict(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

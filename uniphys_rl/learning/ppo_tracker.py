@@ -30,7 +30,7 @@ from ..envs import EnvCfg, HumanoidEnv
 from ..motion import MotionLib, demo_motions
 from ..tasks import TrackingCfg, TrackingTask
 from ..tasks.observations import PROPRIO_DIM, goal_dim
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, restore_run, save_checkpoint
 from .run_cli import append_metrics, log_scalars, write_summary
 from .tracker import TrackerModel, TrackerModelCfg
 
@@ -240,16 +240,7 @@ class TrackerTrainer:
         }
 
     def _restore(self, ckpt: dict) -> None:
-        try:
-            self.model.load_state_dict(ckpt["model"])
-        except RuntimeError as e:
-            raise CheckpointError(
-                "the checkpoint's network does not match this run's config (resume with its own "
-                f"config: leave out --recipe, or pass the run's config.yaml): {str(e)[:300]}"
-            ) from None
-        self.optim.load_state_dict(ckpt["optim"])
-        self.iteration = int(ckpt["iteration"])
-        self.frames = int(ckpt["frames"])
+        self.iteration, self.frames = restore_run(self.model, self.optim, ckpt)
         if ckpt.get("clip_names") == self.lib.names:
             self.fail_rate = ckpt["clip_fail_rate"].to(self.device)
             self.lib.set_weights(ckpt["clip_weights"])

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from .. import config as config_lib
 from ..envs import EnvCfg, HumanoidEnv
 from ..tasks import TrackingCfg, TrackingTask
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, restore_run, save_checkpoint
 from .ppo_tracker import load_motions, load_tracker
 from .pulse import PulseModel, PulseModelCfg, ar1_smoothness, gaussian_kl, pulse_compat
 from .run_cli import append_metrics, log_scalars, write_summary
@@ -202,16 +202,7 @@ class PulseTrainer:
         }
 
     def _restore(self, ckpt: dict) -> None:
-        try:
-            self.model.load_state_dict(ckpt["model"])
-        except RuntimeError as e:
-            raise CheckpointError(
-                "the checkpoint's network does not match this run's config (resume with its own "
-                f"config: leave out --recipe, or pass the run's config.yaml): {str(e)[:300]}"
-            ) from None
-        self.optim.load_state_dict(ckpt["optim"])
-        self.iteration = int(ckpt["iteration"])
-        self.frames = int(ckpt["frames"])
+        self.iteration, self.frames = restore_run(self.model, self.optim, ckpt)
 
     def save(self, name: str = "last.pt") -> Path:
         return save_checkpoint(self.out / name, self.state_dict())
