@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from uniphys_rl.dataset import DatasetError, DatasetReader
+from uniphys_rl.dataset import DatasetError, DatasetReader, sequence_totals
 
 _FEATURES = {  # plotted: name -> (key, slice of the last dim)
     "z": ("z", slice(None)),
@@ -42,8 +42,8 @@ def summarise(ds: DatasetReader, max_frames: int) -> dict:
     status: dict[str, int] = {}
     for m in man.get("motions", []):
         status[m["status"]] = status.get(m["status"], 0) + 1
-    train = [r for r in seqs if r["status"] == "success"]
-    frames = sum(r["num_frames"] for r in seqs)
+    totals = sequence_totals(seqs, fps)
+    frames = totals["frames"]
     vocab = ds.labels
     label_frames = torch.zeros(len(vocab) + 1, dtype=torch.long)  # last: no label
     label_seqs = [set() for _ in range(len(vocab) + 1)]
@@ -71,12 +71,7 @@ def summarise(ds: DatasetReader, max_frames: int) -> dict:
             for m in man.get("motions", [])
             if m["status"] == "crashed"
         ],
-        "sequences": len(seqs),
-        "frames": frames,
-        "hours": frames / fps / 3600,
-        "train_sequences": len(train),
-        "train_frames": sum(r["num_frames"] for r in train),
-        "train_hours": sum(r["num_frames"] for r in train) / fps / 3600,
+        **totals,
         "shards": len(ds.shards),
         "fps": fps,
         "tracking_error_m": None

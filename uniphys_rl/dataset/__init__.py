@@ -19,7 +19,7 @@ from .lock import FolderLock
 from .schema import DATASET_FORMAT, DATASET_VERSION, DatasetError, frame_schema, schema_json
 from .store import DatasetReader, read_manifest
 from .tokens import make_tokens, token_dim
-from .writer import FINAL_STATUSES, DatasetWriter
+from .writer import FINAL_STATUSES, DatasetWriter, sequence_totals
 
 __all__ = [
     "BehaviorClips",
@@ -29,6 +29,7 @@ __all__ = [
     "read_manifest",
     "DatasetWriter",
     "FINAL_STATUSES",
+    "sequence_totals",
     "FolderLock",
     "DatasetError",
     "DATASET_FORMAT",

@@ -35,7 +35,7 @@ from .store import (
     write_json_atomic,
 )
 
-__all__ = ["DatasetWriter", "FINAL_STATUSES"]
+__all__ = ["DatasetWriter", "FINAL_STATUSES", "sequence_totals"]
 
 #: motion statuses that mean "done" (not collected again on resume).
 FINAL_STATUSES = ("success", "failed", "diverged", "crashed")
@@ -235,8 +235,6 @@ class DatasetWriter:
         recs = self.sequences
         fps = float(self.header["fps"])
         counts = {s: sum(m["status"] == s for m in self.motions) for s in _ALL_STATUSES}
-        train = [r for r in recs if r["status"] == "success"]
-        frames = sum(r["num_frames"] for r in recs)
         man = {
             "format": DATASET_FORMAT,
             "version": DATASET_VERSION,
@@ -248,12 +246,7 @@ class DatasetWriter:
             "totals": {
                 "motions": len(self.motions),
                 **counts,
-                "sequences": len(recs),
-                "frames": frames,
-                "hours": frames / fps / 3600.0,
-                "train_sequences": len(train),
-                "train_frames": sum(r["num_frames"] for r in train),
-                "train_hours": sum(r["num_frames"] for r in train) / fps / 3600.0,
+                **sequence_totals(recs, fps),
             },
         }
         write_json_atomic(self.root / MANIFEST, man)
@@ -278,6 +271,21 @@ class DatasetWriter:
 
 
 _ALL_STATUSES = ("pending", *FINAL_STATUSES)
+
+
+def sequence_totals(records: list[dict], fps: float) -> dict:
+    """Counts of sequence ``records`` (each with ``"status"`` and ``"num_frames"``): sequences,
+    frames and hours, all and of the train split (the successful ones)."""
+    frames = sum(r["num_frames"] for r in records)
+    train = sum(r["num_frames"] for r in records if r["status"] == "success")
+    return {
+        "sequences": len(records),
+        "frames": frames,
+        "hours": frames / fps / 3600.0,
+        "train_sequences": sum(r["status"] == "success" for r in records),
+        "train_frames": train,
+        "train_hours": train / fps / 3600.0,
+    }
 
 
 def _shard_entry(name: str, table: dict) -> dict:
