@@ -33,6 +33,7 @@ from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 from torchrl.modules.value_norm import RunningValueNorm
 
 from ..character.skeleton import NUM_DOFS, default_skeleton
+from ..envs.humanoid_env import pd_action_map
 from ..tasks.observations import PROPRIO_DIM, goal_dim
 from .normalizer import RunningNorm
 
@@ -128,8 +129,6 @@ class TrackerModel(nn.Module):
         self.value_norm = RunningValueNorm(shape=1)
         inv_scale = None
         if cfg.residual:
-            from ..envs.humanoid_env import pd_action_map
-
             inv_scale = 1.0 / pd_action_map(default_skeleton(), cfg.knee_scale)[1]
         self.actor_net = _ActorNet(
             self.obs_norm,
